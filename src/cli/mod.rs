@@ -1,0 +1,6 @@
+//! The `posetrack` command line (to be written).
+
+/// Entry point of the binary.
+pub fn main() -> std::process::ExitCode {
+    std::process::ExitCode::SUCCESS
+}

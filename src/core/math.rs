@@ -1,0 +1,338 @@
+//! Rotations and angles: angle wrapping, Tait–Bryan Euler conventions, heading (yaw) extraction.
+//!
+//! The world frame of posetrack is right-handed and **Z-up**: `x` and `y` span the horizontal plane,
+//! `z` points up. A device frame is aligned with the world frame when the subject stands in the rest
+//! pose facing `+x` (so `x` is forward, `y` is left and `z` is up). The heading of a device is the yaw
+//! of its forward (`x`) axis projected on the horizontal plane, counter-clockwise from `+x`.
+//!
+//! Nothing here allocates or does I/O.
+
+use nalgebra::{Matrix3, Unit, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use std::f64::consts::PI;
+use std::fmt;
+use std::str::FromStr;
+
+/// Wraps an angle in radians to `[-pi, pi]`.
+///
+/// Values already inside the interval are returned unchanged (bit for bit), so wrapping is idempotent.
+/// Non-finite input is returned as is.
+#[inline]
+pub fn wrap_angle(a: f64) -> f64 {
+    if (-PI..=PI).contains(&a) || !a.is_finite() {
+        return a;
+    }
+    // rem_euclid can land on exactly -pi for +pi + 2k pi; both ends are allowed.
+    (a + PI).rem_euclid(2.0 * PI) - PI
+}
+
+/// A rotation axis of a frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Axis {
+    X,
+    Y,
+    Z,
+}
+
+impl Axis {
+    /// Index of the axis (x = 0, y = 1, z = 2).
+    #[inline]
+    pub fn index(self) -> usize {
+        match self {
+            Axis::X => 0,
+            Axis::Y => 1,
+            Axis::Z => 2,
+        }
+    }
+
+    /// The unit vector of the axis.
+    pub fn unit(self) -> Unit<Vector3<f64>> {
+        match self {
+            Axis::X => Vector3::x_axis(),
+            Axis::Y => Vector3::y_axis(),
+            Axis::Z => Vector3::z_axis(),
+        }
+    }
+
+    /// Rotation by `angle` radians about this axis.
+    #[inline]
+    pub fn rotation(self, angle: f64) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_axis_angle(&self.unit(), angle)
+    }
+
+    /// Parses `x`, `X`, `y`, ... into an axis.
+    pub fn from_char(c: char) -> Option<Axis> {
+        match c.to_ascii_lowercase() {
+            'x' => Some(Axis::X),
+            'y' => Some(Axis::Y),
+            'z' => Some(Axis::Z),
+            _ => None,
+        }
+    }
+}
+
+/// An intrinsic Tait–Bryan Euler convention: three distinct axes, applied as
+/// `R = R_a(first) * R_b(second) * R_c(third)` (rotate about `a`, then about the new `b`, then about
+/// the newest `c`). Angles are stored in that order.
+///
+/// The default, `ZYX`, is the one of BENCHMARK.md: yaw about the vertical axis first, then pitch,
+/// then roll. Written and parsed as three letters, e.g. `"ZYX"`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct EulerConvention {
+    axes: [Axis; 3],
+}
+
+impl Default for EulerConvention {
+    fn default() -> Self {
+        EulerConvention::ZYX
+    }
+}
+
+/// Error for an Euler convention string that is not three distinct axes.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid Euler convention {0:?}: expected three distinct axes such as \"ZYX\"")]
+pub struct EulerConventionError(pub String);
+
+impl EulerConvention {
+    /// Yaw (Z), pitch (Y), roll (X): the default.
+    pub const ZYX: EulerConvention = EulerConvention {
+        axes: [Axis::Z, Axis::Y, Axis::X],
+    };
+
+    /// Builds a convention from three distinct axes.
+    pub fn new(axes: [Axis; 3]) -> Result<Self, EulerConventionError> {
+        if axes[0] == axes[1] || axes[1] == axes[2] || axes[0] == axes[2] {
+            return Err(EulerConventionError(format!("{:?}", axes)));
+        }
+        Ok(EulerConvention { axes })
+    }
+
+    /// The three axes in order of application.
+    pub fn axes(&self) -> [Axis; 3] {
+        self.axes
+    }
+
+    /// True when the sequence is a cyclic permutation of XYZ.
+    fn cyclic(&self) -> bool {
+        let [i, j, _] = self.axes.map(Axis::index);
+        (j + 3 - i) % 3 == 1
+    }
+
+    /// The rotation for angles `[first, second, third]` in radians.
+    pub fn to_quaternion(&self, angles: [f64; 3]) -> UnitQuaternion<f64> {
+        self.axes[0].rotation(angles[0])
+            * self.axes[1].rotation(angles[1])
+            * self.axes[2].rotation(angles[2])
+    }
+
+    /// The angles `[first, second, third]` of a rotation, the first and third in `[-pi, pi]`, the
+    /// second in `[-pi/2, pi/2]`. At gimbal lock (second angle at +-pi/2) the third angle is set to
+    /// zero and the first carries the whole rotation about the locked axis.
+    pub fn from_quaternion(&self, q: &UnitQuaternion<f64>) -> [f64; 3] {
+        self.from_matrix(q.to_rotation_matrix().matrix())
+    }
+
+    /// As [`EulerConvention::from_quaternion`], from a rotation matrix.
+    pub fn from_matrix(&self, m: &Matrix3<f64>) -> [f64; 3] {
+        let [i, j, k] = self.axes.map(Axis::index);
+        let s = if self.cyclic() { 1.0 } else { -1.0 };
+        let sb = (s * m[(i, k)]).clamp(-1.0, 1.0);
+        let b = sb.asin();
+        if sb.abs() < 1.0 - 1e-12 {
+            let a = (-s * m[(j, k)]).atan2(m[(k, k)]);
+            let c = (-s * m[(i, j)]).atan2(m[(i, i)]);
+            [a, b, c]
+        } else {
+            // Gimbal lock: R = R_i(a) R_j(+-pi/2) R_k(c) depends only on a +- c; put it all in a.
+            let a = (s * m[(k, j)]).atan2(m[(j, j)]);
+            [a, b, 0.0]
+        }
+    }
+}
+
+impl fmt::Display for EulerConvention {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for a in self.axes {
+            let c = match a {
+                Axis::X => 'X',
+                Axis::Y => 'Y',
+                Axis::Z => 'Z',
+            };
+            write!(f, "{c}")?;
+        }
+        Ok(())
+    }
+}
+
+impl FromStr for EulerConvention {
+    type Err = EulerConventionError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let chars: Vec<char> = s.trim().chars().collect();
+        if chars.len() != 3 {
+            return Err(EulerConventionError(s.to_string()));
+        }
+        let mut axes = [Axis::X; 3];
+        for (slot, c) in axes.iter_mut().zip(chars) {
+            *slot = Axis::from_char(c).ok_or_else(|| EulerConventionError(s.to_string()))?;
+        }
+        EulerConvention::new(axes).map_err(|_| EulerConventionError(s.to_string()))
+    }
+}
+
+impl Serialize for EulerConvention {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for EulerConvention {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// Heading (yaw) of a rotation: the angle of its forward (`x`) axis projected on the horizontal
+/// plane, counter-clockwise from world `+x`, in `[-pi, pi]`.
+#[inline]
+pub fn heading_of(q: &UnitQuaternion<f64>) -> f64 {
+    let f = q * Vector3::x();
+    f.y.atan2(f.x)
+}
+
+/// Rotates the horizontal components of `v` by `angle` about the vertical axis, leaving `z` alone.
+#[inline]
+pub fn rotate_z(v: [f64; 3], angle: f64) -> [f64; 3] {
+    let (s, c) = angle.sin_cos();
+    [c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]]
+}
+
+/// Builds a unit quaternion from `[w, x, y, z]`, normalising it. Returns `None` for a zero or
+/// non-finite quaternion.
+pub fn quat_from_wxyz(q: [f64; 4]) -> Option<UnitQuaternion<f64>> {
+    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+    if !n.is_finite() || n < 1e-12 {
+        return None;
+    }
+    Some(UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
+        q[0] / n,
+        q[1] / n,
+        q[2] / n,
+        q[3] / n,
+    )))
+}
+
+/// The `[w, x, y, z]` components of a unit quaternion.
+pub fn quat_to_wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
+    [q.w, q.i, q.j, q.k]
+}
+
+/// Change of axes from a Y-up mocap frame (subject facing `+Z`, left `+X`) to the posetrack world
+/// frame (Z-up, facing `+x`, left `+y`): `(x, y, z)_src -> (z, x, y)_world`. A cyclic permutation, so
+/// handedness is kept.
+#[inline]
+pub fn y_up_to_world(v: &Vector3<f64>) -> Vector3<f64> {
+    Vector3::new(v.z, v.x, v.y)
+}
+
+/// The rotation `P R P^T` that expresses a Y-up source-frame rotation in the world frame.
+#[inline]
+pub fn y_up_rotation_to_world(q: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
+    // The permutation (x,y,z) -> (z,x,y) is itself a rotation by 120 degrees about (1,1,1).
+    let p = UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(0.5, 0.5, 0.5, 0.5));
+    p * q * p.inverse()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const ALL: [&str; 6] = ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"];
+
+    /// Wrapping is identity inside [-pi, pi] and subtracts whole turns outside; the hand-derived
+    /// cases straddle the +-pi seam, where a naive difference of two headings would be off by 2 pi.
+    #[test]
+    fn angle_wrapping_across_plus_minus_pi() {
+        assert_eq!(wrap_angle(0.5), 0.5);
+        assert_eq!(wrap_angle(PI), PI);
+        assert_eq!(wrap_angle(-PI), -PI);
+        // 179 degrees to -179 degrees is a turn of +2 degrees, not -358.
+        let a = 179f64.to_radians();
+        let b = -179f64.to_radians();
+        assert!((wrap_angle(b - a) - 2f64.to_radians()).abs() < 1e-12);
+        assert!((wrap_angle(a - b) + 2f64.to_radians()).abs() < 1e-12);
+        assert!((wrap_angle(3.0 * PI + 0.25) - (-PI + 0.25)).abs() < 1e-12);
+        assert!((wrap_angle(-7.0 * PI / 2.0) - PI / 2.0).abs() < 1e-12);
+        assert!((wrap_angle(10.0 * 2.0 * PI + 0.1) - 0.1).abs() < 1e-9);
+        for i in -1000..1000 {
+            let x = i as f64 * 0.0371;
+            let w = wrap_angle(x);
+            assert!((-PI..=PI).contains(&w));
+            let turns = (x - w) / (2.0 * PI);
+            assert!((turns - turns.round()).abs() < 1e-9, "{x} -> {w}");
+        }
+    }
+
+    #[test]
+    fn euler_round_trip_for_every_convention() {
+        let angles = [[0.3, -0.4, 1.2], [-2.9, 1.1, -0.2], [3.0, -1.5, 2.5], [0.0, 0.0, 0.0]];
+        for name in ALL {
+            let conv: EulerConvention = name.parse().unwrap();
+            assert_eq!(conv.to_string(), name);
+            for a in angles {
+                let q = conv.to_quaternion(a);
+                let b = conv.from_quaternion(&q);
+                for (x, y) in a.iter().zip(b.iter()) {
+                    assert!((x - y).abs() < 1e-9, "{name}: {a:?} -> {b:?}");
+                }
+            }
+        }
+    }
+
+    /// ZYX is yaw-pitch-roll: a pure yaw of 30 degrees is (30, 0, 0); a pure pitch about y (0, 20, 0).
+    #[test]
+    fn zyx_reads_yaw_first() {
+        let c = EulerConvention::ZYX;
+        let yaw = c.from_quaternion(&Axis::Z.rotation(0.5236));
+        assert!((yaw[0] - 0.5236).abs() < 1e-12 && yaw[1].abs() < 1e-12 && yaw[2].abs() < 1e-12);
+        let pitch = c.from_quaternion(&Axis::Y.rotation(0.35));
+        assert!(pitch[0].abs() < 1e-12 && (pitch[1] - 0.35).abs() < 1e-12);
+    }
+
+    #[test]
+    fn gimbal_lock_still_reproduces_the_rotation() {
+        for name in ALL {
+            let conv: EulerConvention = name.parse().unwrap();
+            let q = conv.to_quaternion([0.7, PI / 2.0, 0.2]);
+            let back = conv.to_quaternion(conv.from_quaternion(&q));
+            assert!(q.angle_to(&back) < 1e-6, "{name}");
+        }
+    }
+
+    #[test]
+    fn bad_conventions_are_rejected() {
+        assert!("ZZX".parse::<EulerConvention>().is_err());
+        assert!("ZY".parse::<EulerConvention>().is_err());
+        assert!("ZYW".parse::<EulerConvention>().is_err());
+    }
+
+    #[test]
+    fn heading_is_yaw_of_forward_axis() {
+        let q = Axis::Z.rotation(2.0) * Axis::Y.rotation(0.3);
+        assert!((heading_of(&q) - 2.0).abs() < 1e-12);
+        let v = rotate_z([1.0, 0.0, 5.0], PI / 2.0);
+        assert!(v[0].abs() < 1e-15 && (v[1] - 1.0).abs() < 1e-15 && v[2] == 5.0);
+    }
+
+    #[test]
+    fn y_up_conversion_is_a_rotation() {
+        let v = Vector3::new(1.0, 2.0, 3.0);
+        assert_eq!(y_up_to_world(&v), Vector3::new(3.0, 1.0, 2.0));
+        let r = Axis::Y.rotation(0.4); // yaw about the source vertical
+        let w = y_up_rotation_to_world(&r);
+        let expect = Axis::Z.rotation(0.4);
+        assert!(w.angle_to(&expect) < 1e-12);
+        let src = r * v;
+        assert!((y_up_to_world(&src) - w * y_up_to_world(&v)).norm() < 1e-12);
+    }
+}

@@ -1,0 +1,15 @@
+//! posetrack: position and posture tracking from body-worn inertial sensors through learned
+//! translation manifolds (Valtazanos, Arvind and Ramamoorthy, IPSN 2013).
+//!
+//! The crate is layered; each layer uses only the ones above it:
+//! - [`core`]: the numeric engine, pure (no I/O): sessions, rotations, virtual sensors, training
+//!   (PCA, k-means, per-cluster least squares), the live tracker, the double-integration baseline
+//!   and the metrics of `BENCHMARK.md`.
+//! - [`formats`]: readers and writers of files: BVH, ASF/AMC, the session CSV and JSON forms.
+//! - [`protocols`]: the named benchmark protocols (A, B, L) over a data directory.
+//! - [`cli`]: the `posetrack` command line.
+
+pub mod cli;
+pub mod core;
+pub mod formats;
+pub mod protocols;
