@@ -4,3 +4,5 @@ pub mod math;
 pub mod rng;
 pub mod session;
 pub mod skeleton;
+pub mod baseline;
+pub mod metrics;
