@@ -1,8 +1,21 @@
 //! The numeric core: pure computation on in-memory values, no I/O, no global state.
+//!
+//! The pipeline: [`session`] (the data) → [`features`] (posture vectors) → [`model`] (training:
+//! [`pca`], [`kmeans`], [`lstsq`]) → [`tracker`] (live positions) → [`eval`] (against [`baseline`],
+//! measured by [`metrics`]). [`sensors`] simulates devices from mocap ([`skeleton`]).
 
+pub mod baseline;
+pub mod eval;
+pub mod features;
+pub mod kmeans;
+pub mod lstsq;
 pub mod math;
+pub mod metrics;
+pub mod model;
+pub mod nn;
+pub mod pca;
 pub mod rng;
+pub mod sensors;
 pub mod session;
 pub mod skeleton;
-pub mod baseline;
-pub mod metrics;
+pub mod tracker;

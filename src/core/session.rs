@@ -157,6 +157,11 @@ pub struct CaptureSession {
     /// The subject's segment lengths, if known (needed by the `kinematic` encoding).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub segment_lengths: Option<SegmentLengths>,
+    /// The true heading at the first frame, radians, where the optical source knows it. Evaluation
+    /// starts the tracker from it, as the paper assumes a known initial orientation (like the
+    /// baseline's known initial velocity); without it the first sample's heading is used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_heading: Option<f64>,
     /// The samples, in time order.
     pub frames: Vec<Frame>,
 }
@@ -323,6 +328,14 @@ impl CaptureSession {
         if let Some(s) = &self.segment_lengths {
             s.validate()?;
         }
+        if let Some(h) = self.initial_heading
+            && !h.is_finite()
+        {
+            return Err(SessionError::Field {
+                field: "initial_heading".into(),
+                message: format!("must be a finite number, got {h}"),
+            });
+        }
         if self.frames.len() < 2 {
             return Err(SessionError::TooShort {
                 message: format!("a session needs at least 2 frames, got {}", self.frames.len()),
@@ -454,6 +467,7 @@ pub(crate) mod tests {
             heading_device: "pelvis".into(),
             acceleration_frame: AccelerationFrame::World,
             segment_lengths: None,
+            initial_heading: None,
             frames: (0..frames)
                 .map(|i| Frame {
                     t: i as f64 * 0.1,

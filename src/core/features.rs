@@ -1,0 +1,336 @@
+//! Posture vectors and their differences: the feature encodings of BENCHMARK.md.
+//!
+//! - `euler` (the paper, equation 5): the devices' Euler angles, each in its declared convention,
+//!   concatenated; differences are wrapped to `[-pi, pi]` (footnote 1).
+//! - `kinematic` (beyond the paper): the positions of the hips, knees, ankles and toe joints relative
+//!   to the pelvis, in the heading frame, by forward kinematics from the orientations of the devices
+//!   on the seven lower-body segments and the subject's [`SegmentLengths`]. Differences are plain.
+//!
+//! A [`FeatureSpec`] is fixed at training time and stored in the model, so tracking computes exactly
+//! the features that training did. Its per-sample functions write into caller buffers and allocate
+//! nothing.
+
+use super::math::{rotate_z, wrap_angle};
+use super::session::{CaptureSession, Device, Orientation, SegmentLengths};
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+
+/// Which posture vector to learn from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FeatureEncoding {
+    /// The devices' Euler angles (the paper).
+    #[default]
+    Euler,
+    /// Lower-body joint positions in the heading frame.
+    Kinematic,
+}
+
+impl fmt::Display for FeatureEncoding {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            FeatureEncoding::Euler => "euler",
+            FeatureEncoding::Kinematic => "kinematic",
+        })
+    }
+}
+
+impl FromStr for FeatureEncoding {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "euler" => Ok(FeatureEncoding::Euler),
+            "kinematic" => Ok(FeatureEncoding::Kinematic),
+            _ => Err(format!("unknown feature encoding {s:?}: expected euler or kinematic")),
+        }
+    }
+}
+
+/// The segments the kinematic encoding needs, in the order of [`FeatureSpec::kinematic_devices`],
+/// with the names accepted for each (BVH/CMU names first).
+pub const KINEMATIC_SEGMENTS: [(&str, &[&str]); 7] = [
+    ("pelvis", &["pelvis", "root", "hips"]),
+    ("lfemur", &["lfemur"]),
+    ("ltibia", &["ltibia"]),
+    ("lfoot", &["lfoot"]),
+    ("rfemur", &["rfemur"]),
+    ("rtibia", &["rtibia"]),
+    ("rfoot", &["rfoot"]),
+];
+
+/// Number of joints in the kinematic posture vector (two hips, knees, ankles, toes).
+pub const KINEMATIC_JOINTS: usize = 8;
+
+/// Why features cannot be computed for a session.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum FeatureError {
+    #[error("the kinematic encoding needs a device on segment {0:?}")]
+    MissingSegment(String),
+    #[error("the kinematic encoding needs the subject's segment lengths")]
+    MissingSegmentLengths,
+    #[error("devices differ from the model's: {0}")]
+    DeviceMismatch(String),
+}
+
+/// The feature computation fixed at training time.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FeatureSpec {
+    /// The encoding.
+    pub encoding: FeatureEncoding,
+    /// The devices, as in the training sessions (names, segments and Euler conventions).
+    pub devices: Vec<Device>,
+    /// Index of the heading device.
+    pub heading_device: usize,
+    /// For `kinematic`: indices of the devices on pelvis, lfemur, ltibia, lfoot, rfemur, rtibia,
+    /// rfoot.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kinematic_devices: Option<[usize; 7]>,
+    /// For `kinematic`: the segment lengths used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub segment_lengths: Option<SegmentLengths>,
+}
+
+impl FeatureSpec {
+    /// The spec for `encoding` on the device layout of `session`.
+    pub fn for_session(
+        encoding: FeatureEncoding,
+        session: &CaptureSession,
+    ) -> Result<FeatureSpec, FeatureError> {
+        let heading_device = session
+            .heading_device_index()
+            .ok_or_else(|| FeatureError::DeviceMismatch("no heading device".into()))?;
+        let (kinematic_devices, segment_lengths) = match encoding {
+            FeatureEncoding::Euler => (None, None),
+            FeatureEncoding::Kinematic => {
+                let mut idx = [0usize; 7];
+                for (slot, (role, names)) in idx.iter_mut().zip(KINEMATIC_SEGMENTS) {
+                    *slot = names
+                        .iter()
+                        .find_map(|n| session.device_on_segment(n))
+                        .ok_or_else(|| FeatureError::MissingSegment(role.to_string()))?;
+                }
+                let lengths = session
+                    .segment_lengths
+                    .ok_or(FeatureError::MissingSegmentLengths)?;
+                (Some(idx), Some(lengths))
+            }
+        };
+        Ok(FeatureSpec {
+            encoding,
+            devices: session.devices.clone(),
+            heading_device,
+            kinematic_devices,
+            segment_lengths,
+        })
+    }
+
+    /// Checks that `session` has the same devices (names, in order) and the segment lengths the
+    /// encoding needs. The lengths used are always the model's.
+    pub fn check_session(&self, session: &CaptureSession) -> Result<(), FeatureError> {
+        let names = |ds: &[Device]| ds.iter().map(|d| d.name.clone()).collect::<Vec<_>>();
+        if names(&self.devices) != names(&session.devices) {
+            return Err(FeatureError::DeviceMismatch(format!(
+                "model has {:?}, session has {:?}",
+                names(&self.devices),
+                names(&session.devices)
+            )));
+        }
+        if session.heading_device_index() != Some(self.heading_device) {
+            return Err(FeatureError::DeviceMismatch(format!(
+                "model's heading device is {:?}, session's is {:?}",
+                self.devices[self.heading_device].name, session.heading_device
+            )));
+        }
+        Ok(())
+    }
+
+    /// Length D of the posture vector.
+    pub fn dim(&self) -> usize {
+        match self.encoding {
+            FeatureEncoding::Euler => 3 * self.devices.len(),
+            FeatureEncoding::Kinematic => 3 * KINEMATIC_JOINTS,
+        }
+    }
+
+    /// The heading of a sample: the explicit one if given, else the yaw of the heading device.
+    #[inline]
+    pub fn heading(&self, orientations: &[Orientation], heading: Option<f64>) -> f64 {
+        match heading {
+            Some(h) => h,
+            None => {
+                let d = self.heading_device;
+                orientations[d]
+                    .to_quaternion(&self.devices[d].euler)
+                    .map(|q| super::math::heading_of(&q))
+                    .unwrap_or(f64::NAN)
+            }
+        }
+    }
+
+    /// Writes the posture vector of one sample into `out` (length [`FeatureSpec::dim`]).
+    /// `heading` is the sample's heading (used by the kinematic encoding). No allocation.
+    pub fn posture_into(&self, orientations: &[Orientation], heading: f64, out: &mut [f64]) {
+        match self.encoding {
+            FeatureEncoding::Euler => {
+                for (k, (o, dev)) in orientations.iter().zip(&self.devices).enumerate() {
+                    let e = o.to_euler(&dev.euler);
+                    out[3 * k..3 * k + 3].copy_from_slice(&e);
+                }
+            }
+            FeatureEncoding::Kinematic => {
+                let idx = self.kinematic_devices.expect("kinematic spec has devices");
+                let len = self.segment_lengths.expect("kinematic spec has lengths");
+                let q = |i: usize| -> UnitQuaternion<f64> {
+                    let d = idx[i];
+                    orientations[d]
+                        .to_quaternion(&self.devices[d].euler)
+                        .unwrap_or_else(UnitQuaternion::identity)
+                };
+                let pelvis = q(0);
+                let thigh = Vector3::new(0.0, 0.0, -len.thigh);
+                let shank = Vector3::new(0.0, 0.0, -len.shank);
+                let foot = Vector3::new(len.foot, 0.0, 0.0);
+                let mut k = 0;
+                for (side, base) in [(1.0, 1usize), (-1.0, 4usize)] {
+                    let hip = pelvis * Vector3::new(0.0, side * 0.5 * len.hip_width, 0.0);
+                    let knee = hip + q(base) * thigh;
+                    let ankle = knee + q(base + 1) * shank;
+                    let toe = ankle + q(base + 2) * foot;
+                    for j in [hip, knee, ankle, toe] {
+                        let r = rotate_z([j.x, j.y, j.z], -heading);
+                        out[k..k + 3].copy_from_slice(&r);
+                        k += 3;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Writes the posture difference `(cur - prev) / dt` into `out`, wrapping angle differences for
+    /// the Euler encoding.
+    #[inline]
+    pub fn diff_into(&self, prev: &[f64], cur: &[f64], dt: f64, out: &mut [f64]) {
+        let inv = 1.0 / dt;
+        match self.encoding {
+            FeatureEncoding::Euler => {
+                for ((o, p), c) in out.iter_mut().zip(prev).zip(cur) {
+                    *o = wrap_angle(c - p) * inv;
+                }
+            }
+            FeatureEncoding::Kinematic => {
+                for ((o, p), c) in out.iter_mut().zip(prev).zip(cur) {
+                    *o = (c - p) * inv;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::math::{Axis, EulerConvention};
+    use crate::core::session::tests::tiny_session;
+
+    fn seven_device_session() -> CaptureSession {
+        let mut s = tiny_session(3);
+        let segs = ["pelvis", "lfemur", "ltibia", "lfoot", "rfemur", "rtibia", "rfoot"];
+        s.devices = segs
+            .iter()
+            .map(|n| Device {
+                name: n.to_string(),
+                segment: n.to_string(),
+                euler: EulerConvention::ZYX,
+            })
+            .collect();
+        for f in &mut s.frames {
+            f.orientations = vec![Orientation::Quat([1.0, 0.0, 0.0, 0.0]); 7];
+        }
+        s.segment_lengths = Some(SegmentLengths {
+            hip_width: 0.2,
+            thigh: 0.4,
+            shank: 0.4,
+            foot: 0.1,
+        });
+        s
+    }
+
+    /// Standing in the rest pose with heading 0: left hip (0, 0.1, 0), knee (0, 0.1, -0.4),
+    /// ankle (0, 0.1, -0.8), toe (0.1, 0.1, -0.8); the right side mirrored in y.
+    #[test]
+    fn kinematic_posture_of_the_rest_pose() {
+        let s = seven_device_session();
+        let spec = FeatureSpec::for_session(FeatureEncoding::Kinematic, &s).unwrap();
+        assert_eq!(spec.dim(), 24);
+        let mut out = vec![0.0; 24];
+        spec.posture_into(&s.frames[0].orientations, 0.0, &mut out);
+        let expect = [
+            0.0, 0.1, 0.0, 0.0, 0.1, -0.4, 0.0, 0.1, -0.8, 0.1, 0.1, -0.8, 0.0, -0.1, 0.0, 0.0,
+            -0.1, -0.4, 0.0, -0.1, -0.8, 0.1, -0.1, -0.8,
+        ];
+        for (a, b) in out.iter().zip(expect) {
+            assert!((a - b).abs() < 1e-12, "{out:?}");
+        }
+    }
+
+    /// Turning the whole body by a yaw h and giving heading h leaves the kinematic posture
+    /// unchanged: it is expressed in the heading frame.
+    #[test]
+    fn kinematic_posture_is_in_the_heading_frame() {
+        let s = seven_device_session();
+        let spec = FeatureSpec::for_session(FeatureEncoding::Kinematic, &s).unwrap();
+        let bend = Axis::Y.rotation(-0.6);
+        let mut o: Vec<Orientation> = (0..7)
+            .map(|i| {
+                let q = if i == 1 { bend } else { UnitQuaternion::identity() };
+                Orientation::Quat(crate::core::math::quat_to_wxyz(&q))
+            })
+            .collect();
+        let mut a = vec![0.0; 24];
+        spec.posture_into(&o, 0.0, &mut a);
+        let h = 2.3;
+        let turn = Axis::Z.rotation(h);
+        for (i, x) in o.iter_mut().enumerate() {
+            let q = if i == 1 { turn * bend } else { turn };
+            *x = Orientation::Quat(crate::core::math::quat_to_wxyz(&q));
+        }
+        let mut b = vec![0.0; 24];
+        spec.posture_into(&o, h, &mut b);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-12);
+        }
+        // The bent knee moved forward: knee x = 0.4 sin(0.6).
+        assert!((a[3] - 0.4 * 0.6f64.sin()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn euler_differences_wrap_across_pi() {
+        let s = tiny_session(3);
+        let spec = FeatureSpec::for_session(FeatureEncoding::Euler, &s).unwrap();
+        let prev = [3.1, 0.0, 0.0, -3.1, 0.0, 0.0];
+        let cur = [-3.1, 0.0, 0.0, 3.1, 0.0, 0.0];
+        let mut out = [0.0; 6];
+        spec.diff_into(&prev, &cur, 0.5, &mut out);
+        let step = 2.0 * std::f64::consts::PI - 6.2;
+        assert!((out[0] - step / 0.5).abs() < 1e-12);
+        assert!((out[3] + step / 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn kinematic_needs_segments_and_lengths() {
+        let s = tiny_session(3);
+        assert!(matches!(
+            FeatureSpec::for_session(FeatureEncoding::Kinematic, &s),
+            Err(FeatureError::MissingSegment(_))
+        ));
+        let mut s = seven_device_session();
+        s.segment_lengths = None;
+        assert_eq!(
+            FeatureSpec::for_session(FeatureEncoding::Kinematic, &s),
+            Err(FeatureError::MissingSegmentLengths)
+        );
+    }
+}

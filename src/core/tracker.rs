@@ -1,0 +1,295 @@
+//! Live tracking (paper, section 3.2.2): chain the translations a model predicts from posture
+//! changes into positions.
+//!
+//! Per sample: the posture difference to the previous sample over `dt`, projected on the manifold
+//! (`phi = dpi M`), the nearest cluster centre (equation 17), its map's body-frame velocity (18),
+//! rotated by the heading at the start of the interval, scaled by `dt` and added to the position
+//! (19). A [`Tracker`] owns flat copies of the model's arrays and its buffers, so [`Tracker::step`]
+//! allocates nothing. A malformed sample is an error that leaves the state untouched, so a stream
+//! can go on.
+
+use super::features::FeatureSpec;
+use super::math::wrap_angle;
+use super::model::TranslationModel;
+use super::nn::NearestIndex;
+use super::session::Orientation;
+use serde::{Deserialize, Serialize};
+
+/// Where and how a tracker starts.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrackerConfig {
+    /// Initial position in metres.
+    pub initial_position: [f64; 3],
+    /// Initial heading in the map frame. When given, every sample's heading is offset so that the
+    /// first sample's heading becomes this one (aligning the heading device with the map); when
+    /// `None` sample headings are used as they are.
+    pub initial_heading: Option<f64>,
+    /// Intervals longer than this (seconds) are gaps: the position is held, the estimate flagged,
+    /// and the posture reference restarts at the new sample.
+    pub max_gap_s: f64,
+}
+
+impl TrackerConfig {
+    /// Starts at `position`, with the sample headings as they are and the model's gap limit.
+    pub fn at(model: &TranslationModel, position: [f64; 3]) -> TrackerConfig {
+        TrackerConfig {
+            initial_position: position,
+            initial_heading: None,
+            max_gap_s: model.params.max_gap_s,
+        }
+    }
+}
+
+/// One posture sample as the tracker reads it.
+#[derive(Clone, Copy, Debug)]
+pub struct Sample<'a> {
+    /// Time in seconds.
+    pub t: f64,
+    /// One orientation per model device, in the model's device order.
+    pub orientations: &'a [Orientation],
+    /// Heading from the heading device, if given separately.
+    pub heading: Option<f64>,
+}
+
+/// The tracker's answer to one sample.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    /// Time of the sample.
+    pub t: f64,
+    /// Estimated position, metres.
+    pub position: [f64; 3],
+    /// Heading in the map frame, radians in `[-pi, pi]`.
+    pub heading: f64,
+    /// The cluster chosen for the interval ending here (`None` on the first sample and on gaps).
+    pub cluster: Option<u32>,
+    /// Euclidean distance of the projected posture change to that cluster's centre.
+    pub distance: f64,
+    /// True when the interval ending here was longer than the gap limit and was not integrated.
+    pub gap: bool,
+}
+
+/// A sample the tracker refuses. The tracker's state is unchanged.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum TrackError {
+    #[error("t: must be finite, got {0}")]
+    NonFiniteTime(f64),
+    #[error("t: times must increase: {t} follows {prev}")]
+    TimeNotIncreasing { t: f64, prev: f64 },
+    #[error("orientations: expected {expected} (one per model device), got {got}")]
+    DeviceCount { expected: usize, got: usize },
+    #[error("orientations[{0}]: not a finite, non-zero rotation")]
+    BadOrientation(usize),
+    #[error("heading: must be finite, got {0}")]
+    BadHeading(f64),
+    #[error("config: {0}")]
+    Config(String),
+}
+
+/// A live tracker for one subject.
+#[derive(Clone, Debug)]
+pub struct Tracker {
+    spec: FeatureSpec,
+    dim: usize,
+    d: usize,
+    p: usize,
+    centre_input: bool,
+    mean: Vec<f64>,
+    basis: Vec<f64>,
+    weights: Vec<f64>,
+    index: NearestIndex,
+    max_gap_s: f64,
+    initial_heading: Option<f64>,
+    // State.
+    position: [f64; 3],
+    heading_offset: f64,
+    started: bool,
+    prev_t: f64,
+    prev_heading: f64,
+    prev: Vec<f64>,
+    cur: Vec<f64>,
+    diff: Vec<f64>,
+    phi: Vec<f64>,
+}
+
+impl Tracker {
+    /// A tracker for `model` starting as `config` says.
+    pub fn new(model: &TranslationModel, config: TrackerConfig) -> Result<Tracker, TrackError> {
+        model
+            .validate()
+            .map_err(|e| TrackError::Config(e.to_string()))?;
+        if !(config.max_gap_s > 0.0) || config.initial_position.iter().any(|v| !v.is_finite()) {
+            return Err(TrackError::Config(
+                "initial_position must be finite and max_gap_s positive".into(),
+            ));
+        }
+        if let Some(h) = config.initial_heading
+            && !h.is_finite()
+        {
+            return Err(TrackError::BadHeading(h));
+        }
+        let d = model.pca.dim_out;
+        let dim = model.pca.dim_in;
+        let p = model.map_width();
+        let mut centres = Vec::with_capacity(model.clusters.len() * d);
+        let mut weights = Vec::with_capacity(model.clusters.len() * 3 * p);
+        for c in &model.clusters {
+            centres.extend_from_slice(&c.centre);
+            weights.extend_from_slice(&c.weights);
+        }
+        Ok(Tracker {
+            spec: model.features.clone(),
+            dim,
+            d,
+            p,
+            centre_input: model.params.centre,
+            mean: model.pca.mean.clone(),
+            basis: model.pca.basis.clone(),
+            weights,
+            index: NearestIndex::new(&centres, d),
+            max_gap_s: config.max_gap_s,
+            initial_heading: config.initial_heading,
+            position: config.initial_position,
+            heading_offset: 0.0,
+            started: false,
+            prev_t: f64::NAN,
+            prev_heading: 0.0,
+            prev: vec![0.0; dim],
+            cur: vec![0.0; dim],
+            diff: vec![0.0; dim],
+            phi: vec![0.0; d],
+        })
+    }
+
+    /// The current position estimate.
+    pub fn position(&self) -> [f64; 3] {
+        self.position
+    }
+
+    /// The number of devices a sample must carry.
+    pub fn devices(&self) -> usize {
+        self.spec.devices.len()
+    }
+
+    fn check(&self, s: &Sample) -> Result<(), TrackError> {
+        if !s.t.is_finite() {
+            return Err(TrackError::NonFiniteTime(s.t));
+        }
+        if self.started && s.t <= self.prev_t {
+            return Err(TrackError::TimeNotIncreasing {
+                t: s.t,
+                prev: self.prev_t,
+            });
+        }
+        if s.orientations.len() != self.spec.devices.len() {
+            return Err(TrackError::DeviceCount {
+                expected: self.spec.devices.len(),
+                got: s.orientations.len(),
+            });
+        }
+        for (i, o) in s.orientations.iter().enumerate() {
+            let ok = match o {
+                Orientation::Quat(q) => {
+                    q.iter().all(|v| v.is_finite()) && q.iter().map(|v| v * v).sum::<f64>() > 1e-12
+                }
+                Orientation::Euler(e) => e.iter().all(|v| v.is_finite()),
+            };
+            if !ok {
+                return Err(TrackError::BadOrientation(i));
+            }
+        }
+        if let Some(h) = s.heading
+            && !h.is_finite()
+        {
+            return Err(TrackError::BadHeading(h));
+        }
+        Ok(())
+    }
+
+    /// Takes the next sample and returns the new estimate. The first sample only sets the
+    /// reference posture and heading. Errors leave the tracker as it was.
+    pub fn step(&mut self, s: &Sample) -> Result<Estimate, TrackError> {
+        self.check(s)?;
+        let raw_heading = self.spec.heading(s.orientations, s.heading);
+        if !raw_heading.is_finite() {
+            return Err(TrackError::BadHeading(raw_heading));
+        }
+        if !self.started {
+            self.heading_offset = match self.initial_heading {
+                Some(h) => h - raw_heading,
+                None => 0.0,
+            };
+        }
+        let heading = wrap_angle(raw_heading + self.heading_offset);
+        // The posture is computed from the sample's own (raw) heading, as in training.
+        self.spec
+            .posture_into(s.orientations, raw_heading, &mut self.cur);
+        let mut est = Estimate {
+            t: s.t,
+            position: self.position,
+            heading,
+            cluster: None,
+            distance: 0.0,
+            gap: false,
+        };
+        if self.started {
+            let dt = s.t - self.prev_t;
+            if dt > self.max_gap_s {
+                est.gap = true;
+            } else {
+                self.spec.diff_into(&self.prev, &self.cur, dt, &mut self.diff);
+                self.project();
+                let (c, d2) = self.index.nearest(&self.phi).expect("a model has clusters");
+                let v = self.predict(c);
+                let (sn, cs) = self.prev_heading.sin_cos();
+                self.position[0] += dt * (cs * v[0] - sn * v[1]);
+                self.position[1] += dt * (sn * v[0] + cs * v[1]);
+                self.position[2] += dt * v[2];
+                est.position = self.position;
+                est.cluster = Some(c as u32);
+                est.distance = d2.sqrt();
+            }
+        }
+        std::mem::swap(&mut self.prev, &mut self.cur);
+        self.prev_t = s.t;
+        self.prev_heading = heading;
+        self.started = true;
+        Ok(est)
+    }
+
+    #[inline]
+    fn project(&mut self) {
+        let d = self.d;
+        self.phi.iter_mut().for_each(|v| *v = 0.0);
+        for r in 0..self.dim {
+            let x = if self.centre_input {
+                self.diff[r] - self.mean[r]
+            } else {
+                self.diff[r]
+            };
+            let row = &self.basis[r * d..(r + 1) * d];
+            for (o, b) in self.phi.iter_mut().zip(row) {
+                *o += x * b;
+            }
+        }
+    }
+
+    #[inline]
+    fn predict(&self, c: usize) -> [f64; 3] {
+        let p = self.p;
+        let w = &self.weights[c * 3 * p..(c + 1) * 3 * p];
+        let mut v = [0.0; 3];
+        for (a, out) in v.iter_mut().enumerate() {
+            let row = &w[a * p..(a + 1) * p];
+            let mut s = 0.0;
+            for j in 0..self.d {
+                s += row[j] * self.phi[j];
+            }
+            if p > self.d {
+                s += row[self.d];
+            }
+            *out = s;
+        }
+        v
+    }
+}
