@@ -26,7 +26,10 @@
 //!   and braces on their own line or attached to other tokens are all accepted. Keywords are
 //!   case-insensitive. A joint name is the rest of its `ROOT`/`JOINT` line (so it may contain
 //!   spaces); names must be unique. A missing `CHANNELS` line means zero channels; `OFFSET` is
-//!   required. Only one `ROOT` is supported. Each frame is one line.
+//!   required. Only one `ROOT` is supported. Each frame is one line; blank lines in the motion
+//!   data are skipped, except that a hierarchy with no channels at all (e.g. a root with only an
+//!   `End Site`) has empty frame lines, so its frame count is taken from `Frames:` and any
+//!   non-blank motion line is an error.
 //! - **Joint order** is the order of declaration (depth first), so parents precede children and
 //!   joint 0 is the root.
 //!
@@ -773,7 +776,11 @@ fn build_motion(
         let text = lines[i];
         i += 1;
         if text.trim().is_empty() {
-            continue;
+            if n_values == 0 && frame < declared {
+                // Without any channel a frame line is empty (see the module doc).
+            } else {
+                continue;
+            }
         }
         values.clear();
         for (index, tok) in text.split_whitespace().enumerate() {
@@ -839,6 +846,14 @@ fn build_motion(
         root_positions.push(root * scale);
         rotations.push(local);
         frame += 1;
+    }
+    if n_values == 0 && frame < declared {
+        // Trailing frame lines of a channel-less file may be missing altogether.
+        while frame < declared {
+            root_positions.push(specs.first().map(|s| s.offset).unwrap_or_default() * scale);
+            rotations.push(vec![UnitQuaternion::identity(); specs.len()]);
+            frame += 1;
+        }
     }
     if frame != declared {
         return Err(BvhError::FrameCountMismatch {
