@@ -43,6 +43,7 @@ fn full_session() -> CaptureSession {
         })
         .collect();
     CaptureSession {
+        initial_heading: Some(0.25),
         format_version: SESSION_FORMAT_VERSION,
         name: "walk 01, take 2".into(),
         devices: vec![
@@ -65,6 +66,7 @@ fn full_session() -> CaptureSession {
 /// Euler orientations only: no positions, headings or accelerations.
 fn euler_session() -> CaptureSession {
     CaptureSession {
+        initial_heading: None,
         format_version: SESSION_FORMAT_VERSION,
         name: String::new(),
         devices: vec![device("rfemur", "ZXY"), device("rtibia", "ZYX")],
@@ -106,6 +108,7 @@ const AWKWARD: [f64; 12] = [
 /// One Euler device whose angles and heading run through [`AWKWARD`], plus positions.
 fn awkward_session() -> CaptureSession {
     CaptureSession {
+        initial_heading: None,
         format_version: SESSION_FORMAT_VERSION,
         name: "awkward".into(),
         devices: vec![device("d", "ZYX")],
@@ -348,6 +351,7 @@ fn the_documented_csv_example_parses_to_the_expected_session() {
         acceleration: Some(a),
     };
     let expected = CaptureSession {
+        initial_heading: None,
         format_version: SESSION_FORMAT_VERSION,
         name: "walk-01".into(),
         devices: vec![device("pelvis", "ZYX"), device("lfemur", "ZYX")],

@@ -1,6 +1,41 @@
-//! The `posetrack` command line (to be written).
+//! The `posetrack` command line: argument parsing (clap) and the subcommands. Each subcommand is a
+//! thin shell over [`crate::protocols`] and [`crate::core`]; nothing numeric happens here.
 
-/// Entry point of the binary.
-pub fn main() -> std::process::ExitCode {
-    std::process::ExitCode::SUCCESS
+mod eval;
+mod import;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Position and posture tracking from body-worn inertial sensors.
+#[derive(Debug, Parser)]
+#[command(name = "posetrack", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Train on some trials and evaluate on others, against double integration.
+    Eval(eval::EvalArgs),
+    /// Turn a mocap file into a capture session with virtual sensors (or convert a session file).
+    Import(import::ImportArgs),
+}
+
+/// Runs the command line with the process arguments.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Eval(a) => eval::run(a),
+        Command::Import(a) => import::run(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
 }

@@ -3,14 +3,17 @@
 //! - `euler` (the paper, equation 5): the devices' Euler angles, each in its declared convention,
 //!   concatenated; differences are wrapped to `[-pi, pi]` (footnote 1).
 //! - `kinematic` (beyond the paper): the positions of the hips, knees, ankles and toe joints relative
-//!   to the pelvis, in the heading frame, by forward kinematics from the orientations of the devices
-//!   on the seven lower-body segments and the subject's [`SegmentLengths`]. Differences are plain.
+//!   to the pelvis, by forward kinematics from the orientations of the devices on the seven
+//!   lower-body segments and the subject's [`SegmentLengths`]. The difference of two postures is
+//!   expressed in the heading frame at the start of the interval, as the translation is: taking each
+//!   posture in its own heading frame would add the heading's sample-to-sample noise (rotating
+//!   joints up to a metre from the pelvis) to every difference.
 //!
 //! A [`FeatureSpec`] is fixed at training time and stored in the model, so tracking computes exactly
 //! the features that training did. Its per-sample functions write into caller buffers and allocate
 //! nothing.
 
-use super::math::{rotate_z, wrap_angle};
+use super::math::wrap_angle;
 use super::session::{CaptureSession, Device, Orientation, SegmentLengths};
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -43,7 +46,9 @@ impl FromStr for FeatureEncoding {
         match s {
             "euler" => Ok(FeatureEncoding::Euler),
             "kinematic" => Ok(FeatureEncoding::Kinematic),
-            _ => Err(format!("unknown feature encoding {s:?}: expected euler or kinematic")),
+            _ => Err(format!(
+                "unknown feature encoding {s:?}: expected euler or kinematic"
+            )),
         }
     }
 }
@@ -170,9 +175,9 @@ impl FeatureSpec {
         }
     }
 
-    /// Writes the posture vector of one sample into `out` (length [`FeatureSpec::dim`]).
-    /// `heading` is the sample's heading (used by the kinematic encoding). No allocation.
-    pub fn posture_into(&self, orientations: &[Orientation], heading: f64, out: &mut [f64]) {
+    /// Writes the posture vector of one sample into `out` (length [`FeatureSpec::dim`]): Euler
+    /// angles, or pelvis-relative joint positions in world axes. No allocation.
+    pub fn posture_into(&self, orientations: &[Orientation], out: &mut [f64]) {
         match self.encoding {
             FeatureEncoding::Euler => {
                 for (k, (o, dev)) in orientations.iter().zip(&self.devices).enumerate() {
@@ -200,8 +205,7 @@ impl FeatureSpec {
                     let ankle = knee + q(base + 1) * shank;
                     let toe = ankle + q(base + 2) * foot;
                     for j in [hip, knee, ankle, toe] {
-                        let r = rotate_z([j.x, j.y, j.z], -heading);
-                        out[k..k + 3].copy_from_slice(&r);
+                        out[k..k + 3].copy_from_slice(&[j.x, j.y, j.z]);
                         k += 3;
                     }
                 }
@@ -209,10 +213,11 @@ impl FeatureSpec {
         }
     }
 
-    /// Writes the posture difference `(cur - prev) / dt` into `out`, wrapping angle differences for
-    /// the Euler encoding.
+    /// Writes the posture difference `(cur - prev) / dt` into `out`: angle differences wrapped to
+    /// `[-pi, pi]` for the Euler encoding; joint displacements rotated into the heading frame of the
+    /// interval's start (`heading`) for the kinematic one.
     #[inline]
-    pub fn diff_into(&self, prev: &[f64], cur: &[f64], dt: f64, out: &mut [f64]) {
+    pub fn diff_into(&self, prev: &[f64], cur: &[f64], dt: f64, heading: f64, out: &mut [f64]) {
         let inv = 1.0 / dt;
         match self.encoding {
             FeatureEncoding::Euler => {
@@ -221,8 +226,16 @@ impl FeatureSpec {
                 }
             }
             FeatureEncoding::Kinematic => {
-                for ((o, p), c) in out.iter_mut().zip(prev).zip(cur) {
-                    *o = (c - p) * inv;
+                let (sn, cs) = (-heading).sin_cos();
+                for ((o, p), c) in out
+                    .chunks_exact_mut(3)
+                    .zip(prev.chunks_exact(3))
+                    .zip(cur.chunks_exact(3))
+                {
+                    let (dx, dy) = ((c[0] - p[0]) * inv, (c[1] - p[1]) * inv);
+                    o[0] = cs * dx - sn * dy;
+                    o[1] = sn * dx + cs * dy;
+                    o[2] = (c[2] - p[2]) * inv;
                 }
             }
         }
@@ -237,7 +250,9 @@ mod tests {
 
     fn seven_device_session() -> CaptureSession {
         let mut s = tiny_session(3);
-        let segs = ["pelvis", "lfemur", "ltibia", "lfoot", "rfemur", "rtibia", "rfoot"];
+        let segs = [
+            "pelvis", "lfemur", "ltibia", "lfoot", "rfemur", "rtibia", "rfoot",
+        ];
         s.devices = segs
             .iter()
             .map(|n| Device {
@@ -266,7 +281,7 @@ mod tests {
         let spec = FeatureSpec::for_session(FeatureEncoding::Kinematic, &s).unwrap();
         assert_eq!(spec.dim(), 24);
         let mut out = vec![0.0; 24];
-        spec.posture_into(&s.frames[0].orientations, 0.0, &mut out);
+        spec.posture_into(&s.frames[0].orientations, &mut out);
         let expect = [
             0.0, 0.1, 0.0, 0.0, 0.1, -0.4, 0.0, 0.1, -0.8, 0.1, 0.1, -0.8, 0.0, -0.1, 0.0, 0.0,
             -0.1, -0.4, 0.0, -0.1, -0.8, 0.1, -0.1, -0.8,
@@ -277,33 +292,45 @@ mod tests {
     }
 
     /// Turning the whole body by a yaw h and giving heading h leaves the kinematic posture
-    /// unchanged: it is expressed in the heading frame.
+    /// difference unchanged: it is expressed in the heading frame of the interval's start.
     #[test]
-    fn kinematic_posture_is_in_the_heading_frame() {
+    fn kinematic_differences_are_in_the_heading_frame() {
         let s = seven_device_session();
         let spec = FeatureSpec::for_session(FeatureEncoding::Kinematic, &s).unwrap();
-        let bend = Axis::Y.rotation(-0.6);
-        let mut o: Vec<Orientation> = (0..7)
-            .map(|i| {
-                let q = if i == 1 { bend } else { UnitQuaternion::identity() };
-                Orientation::Quat(crate::core::math::quat_to_wxyz(&q))
-            })
-            .collect();
-        let mut a = vec![0.0; 24];
-        spec.posture_into(&o, 0.0, &mut a);
+        let posture = |turn: UnitQuaternion<f64>, bend: f64| {
+            let o: Vec<Orientation> = (0..7)
+                .map(|i| {
+                    let q = if i == 1 {
+                        turn * Axis::Y.rotation(-bend)
+                    } else {
+                        turn
+                    };
+                    Orientation::Quat(crate::core::math::quat_to_wxyz(&q))
+                })
+                .collect();
+            let mut out = vec![0.0; 24];
+            spec.posture_into(&o, &mut out);
+            out
+        };
+        let (a0, a1) = (
+            posture(UnitQuaternion::identity(), 0.0),
+            posture(UnitQuaternion::identity(), 0.6),
+        );
         let h = 2.3;
-        let turn = Axis::Z.rotation(h);
-        for (i, x) in o.iter_mut().enumerate() {
-            let q = if i == 1 { turn * bend } else { turn };
-            *x = Orientation::Quat(crate::core::math::quat_to_wxyz(&q));
-        }
-        let mut b = vec![0.0; 24];
-        spec.posture_into(&o, h, &mut b);
-        for (x, y) in a.iter().zip(&b) {
+        let (b0, b1) = (
+            posture(Axis::Z.rotation(h), 0.0),
+            posture(Axis::Z.rotation(h), 0.6),
+        );
+        let (mut da, mut db) = (vec![0.0; 24], vec![0.0; 24]);
+        spec.diff_into(&a0, &a1, 0.5, 0.0, &mut da);
+        spec.diff_into(&b0, &b1, 0.5, h, &mut db);
+        for (x, y) in da.iter().zip(&db) {
             assert!((x - y).abs() < 1e-12);
         }
-        // The bent knee moved forward: knee x = 0.4 sin(0.6).
-        assert!((a[3] - 0.4 * 0.6f64.sin()).abs() < 1e-12);
+        // Bending the hip 0.6 rad swings the left knee forward by 0.4 sin(0.6) and up by
+        // 0.4 (1 - cos 0.6), over 0.5 s.
+        assert!((da[3] - 0.4 * 0.6f64.sin() / 0.5).abs() < 1e-12);
+        assert!((da[5] - 0.4 * (1.0 - 0.6f64.cos()) / 0.5).abs() < 1e-12);
     }
 
     #[test]
@@ -313,7 +340,7 @@ mod tests {
         let prev = [3.1, 0.0, 0.0, -3.1, 0.0, 0.0];
         let cur = [-3.1, 0.0, 0.0, 3.1, 0.0, 0.0];
         let mut out = [0.0; 6];
-        spec.diff_into(&prev, &cur, 0.5, &mut out);
+        spec.diff_into(&prev, &cur, 0.5, 0.0, &mut out);
         let step = 2.0 * std::f64::consts::PI - 6.2;
         assert!((out[0] - step / 0.5).abs() < 1e-12);
         assert!((out[3] + step / 0.5).abs() < 1e-12);

@@ -235,7 +235,12 @@ mod tests {
     /// one (0.05 is generous), every blob maps to one cluster, and the sizes are 200.
     #[test]
     fn kmeans_recovers_well_separated_blobs() {
-        let truth = [[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0], [0.0, 0.0, 10.0]];
+        let truth = [
+            [0.0, 0.0, 0.0],
+            [10.0, 0.0, 0.0],
+            [0.0, 10.0, 0.0],
+            [0.0, 0.0, 10.0],
+        ];
         let mut rng = Rng::new(5);
         let mut pts = Vec::new();
         for c in &truth {
@@ -258,7 +263,11 @@ mod tests {
         assert_eq!(fit.sizes.iter().sum::<usize>(), 800);
         for (b, c) in truth.iter().enumerate() {
             let label = fit.labels[b * 200];
-            assert!(fit.labels[b * 200..(b + 1) * 200].iter().all(|&l| l == label));
+            assert!(
+                fit.labels[b * 200..(b + 1) * 200]
+                    .iter()
+                    .all(|&l| l == label)
+            );
             assert_eq!(fit.sizes[label], 200);
             let centre = &fit.centres[label * 3..label * 3 + 3];
             assert!(dist2(centre, c).sqrt() < 0.05, "{centre:?} vs {c:?}");

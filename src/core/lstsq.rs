@@ -111,7 +111,12 @@ mod tests {
         let none = solve(&DMatrix::zeros(0, 3), &DMatrix::zeros(0, 3), 0.0, &[]);
         assert_eq!(none.rank, 0);
         assert!(none.weights.iter().all(|v| *v == 0.0));
-        let zeros = solve(&DMatrix::zeros(4, 3), &DMatrix::from_element(4, 1, 1.0), 0.0, &[]);
+        let zeros = solve(
+            &DMatrix::zeros(4, 3),
+            &DMatrix::from_element(4, 1, 1.0),
+            0.0,
+            &[],
+        );
         assert!(zeros.weights.iter().all(|v| *v == 0.0));
     }
 

@@ -275,7 +275,12 @@ mod tests {
 
     #[test]
     fn euler_round_trip_for_every_convention() {
-        let angles = [[0.3, -0.4, 1.2], [-2.9, 1.1, -0.2], [3.0, -1.5, 2.5], [0.0, 0.0, 0.0]];
+        let angles = [
+            [0.3, -0.4, 1.2],
+            [-2.9, 1.1, -0.2],
+            [3.0, -1.5, 2.5],
+            [0.0, 0.0, 0.0],
+        ];
         for name in ALL {
             let conv: EulerConvention = name.parse().unwrap();
             assert_eq!(conv.to_string(), name);
@@ -293,8 +298,8 @@ mod tests {
     #[test]
     fn zyx_reads_yaw_first() {
         let c = EulerConvention::ZYX;
-        let yaw = c.from_quaternion(&Axis::Z.rotation(0.5236));
-        assert!((yaw[0] - 0.5236).abs() < 1e-12 && yaw[1].abs() < 1e-12 && yaw[2].abs() < 1e-12);
+        let yaw = c.from_quaternion(&Axis::Z.rotation(0.5));
+        assert!((yaw[0] - 0.5).abs() < 1e-12 && yaw[1].abs() < 1e-12 && yaw[2].abs() < 1e-12);
         let pitch = c.from_quaternion(&Axis::Y.rotation(0.35));
         assert!(pitch[0].abs() < 1e-12 && (pitch[1] - 0.35).abs() < 1e-12);
     }

@@ -286,7 +286,10 @@ impl TranslationModel {
         let bad = |m: String| Err(ModelError::Inconsistent(m));
         let (dim, d) = (self.pca.dim_in, self.pca.dim_out);
         if dim != self.features.dim() {
-            return bad(format!("PCA input {dim} but features give {}", self.features.dim()));
+            return bad(format!(
+                "PCA input {dim} but features give {}",
+                self.features.dim()
+            ));
         }
         if d == 0 || d > dim || self.pca.basis.len() != dim * d || self.pca.mean.len() != dim {
             return bad("PCA basis has the wrong shape".into());
@@ -306,7 +309,13 @@ impl TranslationModel {
                 return bad(format!("cluster {i} has a non-finite value"));
             }
         }
-        if self.pca.basis.iter().chain(&self.pca.mean).any(|v| !v.is_finite()) {
+        if self
+            .pca
+            .basis
+            .iter()
+            .chain(&self.pca.mean)
+            .any(|v| !v.is_finite())
+        {
             return bad("PCA has a non-finite value".into());
         }
         Ok(())
@@ -370,19 +379,22 @@ pub fn training_pairs(
     for s in sessions {
         frames += s.frames.len();
         let h0 = spec.heading(&s.frames[0].orientations, s.frames[0].heading);
-        spec.posture_into(&s.frames[0].orientations, h0, &mut prev);
+        spec.posture_into(&s.frames[0].orientations, &mut prev);
         let mut h_prev = h0;
         for w in s.frames.windows(2) {
             let (a, b) = (&w[0], &w[1]);
             let h = spec.heading(&b.orientations, b.heading);
-            spec.posture_into(&b.orientations, h, &mut cur);
+            spec.posture_into(&b.orientations, &mut cur);
             let dt = b.t - a.t;
             if dt > max_gap_s {
                 gaps += 1;
             } else {
-                spec.diff_into(&prev, &cur, dt, &mut diff);
+                spec.diff_into(&prev, &cur, dt, h_prev, &mut diff);
                 dpi.extend_from_slice(&diff);
-                let (pa, pb) = (a.position.expect("validated"), b.position.expect("validated"));
+                let (pa, pb) = (
+                    a.position.expect("validated"),
+                    b.position.expect("validated"),
+                );
                 let world = [pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]];
                 let body = rotate_z(world, -h_prev);
                 dp.extend(body.iter().map(|v| v / dt));
@@ -403,7 +415,10 @@ pub fn training_pairs(
 }
 
 /// Trains a model on `sessions` (all with the same devices, each with ground truth).
-pub fn train(sessions: &[&CaptureSession], params: &TrainParams) -> Result<TranslationModel, FitError> {
+pub fn train(
+    sessions: &[&CaptureSession],
+    params: &TrainParams,
+) -> Result<TranslationModel, FitError> {
     train_with_progress(sessions, params, &mut |_, _| {})
 }
 
@@ -488,9 +503,13 @@ pub fn train_with_progress(
     let mut rank_deficient = Vec::new();
     let mut pred = DMatrix::zeros(n, 3);
     for (ci, (&orig, rows)) in kept.iter().zip(&members).enumerate() {
-        let x = DMatrix::from_fn(rows.len(), p, |r, c| {
-            if c < d { phi[(rows[r], c)] } else { 1.0 }
-        });
+        let x = DMatrix::from_fn(
+            rows.len(),
+            p,
+            |r, c| {
+                if c < d { phi[(rows[r], c)] } else { 1.0 }
+            },
+        );
         let y = DMatrix::from_fn(rows.len(), 3, |r, c| pairs.dp[(rows[r], c)]);
         let fit = lstsq::solve(&x, &y, params.ridge, &unpenalised);
         if fit.rank < p {
@@ -514,16 +533,17 @@ pub fn train_with_progress(
             size: rows.len(),
             weights: w,
             rank: fit.rank,
-            residual_rms: [fit.residual_rms[0], fit.residual_rms[1], fit.residual_rms[2]],
+            residual_rms: [
+                fit.residual_rms[0],
+                fit.residual_rms[1],
+                fit.residual_rms[2],
+            ],
         });
     }
     progress(Stage::Summary, 0.95);
     let err = &pred - &pairs.dp;
     let rmse = [0, 1, 2].map(|c| (err.column(c).norm_squared() / n as f64).sqrt());
-    let step = (0..n)
-        .map(|r| pairs.dt[r] * err.row(r).norm())
-        .sum::<f64>()
-        / n as f64;
+    let step = (0..n).map(|r| pairs.dt[r] * err.row(r).norm()).sum::<f64>() / n as f64;
     let summary = TrainingSummary {
         sessions: sessions.len(),
         frames: pairs.frames,
@@ -577,7 +597,10 @@ mod tests {
         for p in bad {
             assert!(matches!(train(&[], &p), Err(FitError::Param(_))), "{p:?}");
         }
-        assert_eq!(train(&[], &TrainParams::default()), Err(FitError::NoSessions));
+        assert_eq!(
+            train(&[], &TrainParams::default()),
+            Err(FitError::NoSessions)
+        );
         assert_eq!(ClusterCount::Fraction(0.02).resolve(3383), 67);
         assert_eq!(ClusterCount::Fraction(0.02).resolve(10), 1);
     }
@@ -585,8 +608,22 @@ mod tests {
     #[test]
     fn too_little_data_is_a_clear_error() {
         let s = tiny_session(12); // 11 differences
-        let e = train(&[&s], &TrainParams::default().clusters(ClusterCount::Fixed(20))).unwrap_err();
-        assert!(matches!(e, FitError::NotEnoughSamples { points: 11, needed: 20, .. }), "{e}");
+        let e = train(
+            &[&s],
+            &TrainParams::default().clusters(ClusterCount::Fixed(20)),
+        )
+        .unwrap_err();
+        assert!(
+            matches!(
+                e,
+                FitError::NotEnoughSamples {
+                    points: 11,
+                    needed: 20,
+                    ..
+                }
+            ),
+            "{e}"
+        );
         let short = tiny_session(5);
         let e = train(&[&short], &TrainParams::default()).unwrap_err();
         assert!(matches!(e, FitError::Session { index: 0, .. }), "{e}");

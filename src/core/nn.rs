@@ -34,7 +34,10 @@ pub struct NearestIndex {
 impl NearestIndex {
     /// Builds the index over the rows of `points` (row-major, `n * d` values).
     pub fn new(points: &[f64], d: usize) -> NearestIndex {
-        assert!(d > 0 && points.len() % d == 0, "points must be n x d");
+        assert!(
+            d > 0 && points.len().is_multiple_of(d),
+            "points must be n x d"
+        );
         let n = points.len() / d;
         let mut ids: Vec<u32> = (0..n as u32).collect();
         let mut nodes = Vec::new();
@@ -104,7 +107,11 @@ impl NearestIndex {
             return;
         }
         let diff = q[nd.dim] - nd.split;
-        let (near, far) = if diff <= 0.0 { (nd.a, nd.b) } else { (nd.b, nd.a) };
+        let (near, far) = if diff <= 0.0 {
+            (nd.a, nd.b)
+        } else {
+            (nd.b, nd.a)
+        };
         self.descend(near as usize, q, best);
         // `<=` so that an equally distant point on the other side can still win a tie.
         if diff * diff <= best.1 {
@@ -113,7 +120,14 @@ impl NearestIndex {
     }
 }
 
-fn build(points: &[f64], d: usize, ids: &mut [u32], lo: usize, hi: usize, nodes: &mut Vec<Node>) -> u32 {
+fn build(
+    points: &[f64],
+    d: usize,
+    ids: &mut [u32],
+    lo: usize,
+    hi: usize,
+    nodes: &mut Vec<Node>,
+) -> u32 {
     let me = nodes.len();
     nodes.push(Node {
         dim: usize::MAX,
@@ -172,7 +186,14 @@ mod tests {
     #[test]
     fn tree_agrees_with_a_plain_scan() {
         let mut rng = Rng::new(11);
-        for &(n, d) in &[(5usize, 3usize), (47, 3), (48, 3), (300, 2), (2000, 3), (700, 4)] {
+        for &(n, d) in &[
+            (5usize, 3usize),
+            (47, 3),
+            (48, 3),
+            (300, 2),
+            (2000, 3),
+            (700, 4),
+        ] {
             let mut pts: Vec<f64> = (0..n * d).map(|_| rng.gauss(1.0)).collect();
             // A duplicate point: ties must go to the lower index.
             if n > 10 {
@@ -191,6 +212,10 @@ mod tests {
                 assert_eq!((i, s), (bi, bs), "n={n} d={d}");
             }
         }
-        assert!(NearestIndex::new(&[], 3).nearest(&[0.0, 0.0, 0.0]).is_none());
+        assert!(
+            NearestIndex::new(&[], 3)
+                .nearest(&[0.0, 0.0, 0.0])
+                .is_none()
+        );
     }
 }

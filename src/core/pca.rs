@@ -51,22 +51,26 @@ impl Pca {
                 input: dim,
             });
         }
-        for c in 0..dim {
-            for r in 0..n {
-                if !data[(r, c)].is_finite() {
-                    return Err(PcaError::NonFinite { row: r, col: c });
-                }
-            }
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            // nalgebra stores column-major.
+            return Err(PcaError::NonFinite {
+                row: i % n,
+                col: i / n,
+            });
         }
         let mean: Vec<f64> = (0..dim).map(|c| data.column(c).mean()).collect();
         let mut centred = data.clone();
-        for c in 0..dim {
-            centred.column_mut(c).add_scalar_mut(-mean[c]);
+        for (c, m) in mean.iter().enumerate() {
+            centred.column_mut(c).add_scalar_mut(-m);
         }
         let cov = (centred.transpose() * &centred) / n as f64;
         let eig = SymmetricEigen::new(cov);
         let mut order: Vec<usize> = (0..dim).collect();
-        order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]).then(a.cmp(&b)));
+        order.sort_by(|&a, &b| {
+            eig.eigenvalues[b]
+                .total_cmp(&eig.eigenvalues[a])
+                .then(a.cmp(&b))
+        });
         let eigenvalues: Vec<f64> = order.iter().map(|&i| eig.eigenvalues[i].max(0.0)).collect();
         let total: f64 = eigenvalues.iter().sum();
         let mut basis = vec![0.0; dim * d];
@@ -171,7 +175,10 @@ mod tests {
         // eigenvectors by about cov(a, b) / (9 - 1) <= 3 * 3 * 0.007 / 8 = 0.008 at three sigma;
         // the components along u themselves move only to second order. The rank-2 structure is
         // exact: u and v have no component along (1, -1, 0).
-        assert!((u[0] - s).abs() < 1e-4 && (u[1] - s).abs() < 1e-4 && u[2].abs() < 0.01, "{u:?}");
+        assert!(
+            (u[0] - s).abs() < 1e-4 && (u[1] - s).abs() < 1e-4 && u[2].abs() < 0.01,
+            "{u:?}"
+        );
         assert!(v[0].abs() < 0.01 && (v[2] - 1.0).abs() < 1e-4, "{v:?}");
         assert!((u[0] - u[1]).abs() < 1e-9 && (v[0] - v[1]).abs() < 1e-9);
         assert!((p.explained_variance() - 1.0).abs() < 1e-9);
@@ -207,7 +214,10 @@ mod tests {
         let one = DMatrix::from_element(1, 3, 1.0);
         assert_eq!(Pca::fit(&one, 2), Err(PcaError::NotEnoughSamples(1)));
         let m = DMatrix::from_element(5, 3, 1.0);
-        assert!(matches!(Pca::fit(&m, 4), Err(PcaError::BadLatentDim { .. })));
+        assert!(matches!(
+            Pca::fit(&m, 4),
+            Err(PcaError::BadLatentDim { .. })
+        ));
         let mut m = DMatrix::from_element(5, 3, 1.0);
         m[(2, 1)] = f64::NAN;
         assert_eq!(Pca::fit(&m, 2), Err(PcaError::NonFinite { row: 2, col: 1 }));

@@ -103,18 +103,25 @@ mod tests {
 
     #[test]
     fn same_seed_same_stream_other_seed_other_stream() {
-        let a: Vec<u64> = (0..5).map({
-            let mut r = Rng::new(7);
-            move |_| r.next_u64()
-        }).collect();
-        let b: Vec<u64> = (0..5).map({
-            let mut r = Rng::new(7);
-            move |_| r.next_u64()
-        }).collect();
+        let a: Vec<u64> = (0..5)
+            .map({
+                let mut r = Rng::new(7);
+                move |_| r.next_u64()
+            })
+            .collect();
+        let b: Vec<u64> = (0..5)
+            .map({
+                let mut r = Rng::new(7);
+                move |_| r.next_u64()
+            })
+            .collect();
         let c = Rng::new(8).next_u64();
         assert_eq!(a, b);
         assert_ne!(a[0], c);
-        assert_ne!(Rng::for_stream(0, "16_12").next_u64(), Rng::for_stream(0, "16_14").next_u64());
+        assert_ne!(
+            Rng::for_stream(0, "16_12").next_u64(),
+            Rng::for_stream(0, "16_14").next_u64()
+        );
     }
 
     /// SplitMix64 from state 0 gives 0xE220A8397B1DCDAF first (the reference implementation's value).
@@ -141,6 +148,11 @@ mod tests {
             c[r.below(4)] += 1;
             c
         });
-        assert!(counts.iter().all(|&c| (c as f64 - n as f64 / 4.0).abs() < 1500.0), "{counts:?}");
+        assert!(
+            counts
+                .iter()
+                .all(|&c| (c as f64 - n as f64 / 4.0).abs() < 1500.0),
+            "{counts:?}"
+        );
     }
 }

@@ -56,7 +56,9 @@ impl FromStr for NoisePreset {
         match s {
             "ideal" => Ok(NoisePreset::Ideal),
             "mems" => Ok(NoisePreset::Mems),
-            _ => Err(format!("unknown noise preset {s:?}: expected ideal or mems")),
+            _ => Err(format!(
+                "unknown noise preset {s:?}: expected ideal or mems"
+            )),
         }
     }
 }
@@ -123,13 +125,9 @@ pub enum SensorError {
 }
 
 fn resolve_segment(skeleton: &Skeleton, name: &str) -> Option<usize> {
-    skeleton.index_of(name).or_else(|| {
-        if name == "pelvis" {
-            Some(0)
-        } else {
-            None
-        }
-    })
+    skeleton
+        .index_of(name)
+        .or_else(|| if name == "pelvis" { Some(0) } else { None })
 }
 
 /// Segment lengths of the lower body measured on the skeleton's rest pose: hip width between the
@@ -161,7 +159,7 @@ pub fn synthesize(
     if motion.len() < 2 {
         return Err(SensorError::TooShort(motion.len()));
     }
-    if !(motion.frame_time > 0.0) {
+    if motion.frame_time.is_nan() || motion.frame_time <= 0.0 {
         return Err(SensorError::FrameTime(motion.frame_time));
     }
     let mut joints = Vec::with_capacity(spec.devices.len());

@@ -233,7 +233,9 @@ fn check_finite(index: usize, field: &str, values: &[f64]) -> Result<(), Session
 impl CaptureSession {
     /// Index of the heading device, if the name is one of the devices.
     pub fn heading_device_index(&self) -> Option<usize> {
-        self.devices.iter().position(|d| d.name == self.heading_device)
+        self.devices
+            .iter()
+            .position(|d| d.name == self.heading_device)
     }
 
     /// Index of the device on `segment`, if any.
@@ -338,7 +340,10 @@ impl CaptureSession {
         }
         if self.frames.len() < 2 {
             return Err(SessionError::TooShort {
-                message: format!("a session needs at least 2 frames, got {}", self.frames.len()),
+                message: format!(
+                    "a session needs at least 2 frames, got {}",
+                    self.frames.len()
+                ),
             });
         }
         let n_dev = self.devices.len();
@@ -509,7 +514,10 @@ pub(crate) mod tests {
         assert_eq!(e.field(), "frames[2].position[1]");
         let mut s = tiny_session(5);
         s.frames[4].orientations[1] = Orientation::Euler([0.0, f64::INFINITY, 0.0]);
-        assert_eq!(s.validate().unwrap_err().field(), "frames[4].orientations[1][1]");
+        assert_eq!(
+            s.validate().unwrap_err().field(),
+            "frames[4].orientations[1][1]"
+        );
     }
 
     #[test]
@@ -518,7 +526,10 @@ pub(crate) mod tests {
         s.frames[1].orientations.pop();
         let e = s.validate().unwrap_err();
         assert_eq!(e.field(), "frames[1].orientations");
-        assert!(e.to_string().contains("expected one orientation per device (2), got 1"));
+        assert!(
+            e.to_string()
+                .contains("expected one orientation per device (2), got 1")
+        );
         let mut s = tiny_session(5);
         s.frames[2].orientations[0] = Orientation::Quat([0.9, 0.0, 0.0, 0.0]);
         let e = s.validate().unwrap_err();

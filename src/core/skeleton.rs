@@ -166,7 +166,10 @@ mod tests {
         let hip = pose.positions[1];
         let knee = pose.positions[2];
         assert!((hip - Vector3::new(0.0, 0.1, 1.0)).norm() < 1e-12);
-        assert!((knee - Vector3::new(0.4, 0.1, 1.0)).norm() < 1e-12, "{knee}");
+        assert!(
+            (knee - Vector3::new(0.4, 0.1, 1.0)).norm() < 1e-12,
+            "{knee}"
+        );
         // Source x is world y, so the thigh rotation is R_y(-90 deg) in world axes, which indeed
         // carries down (0, 0, -1) to forward (1, 0, 0); the shin inherits it.
         let expect = Axis::Y.rotation(-std::f64::consts::FRAC_PI_2);

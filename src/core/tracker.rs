@@ -118,7 +118,10 @@ impl Tracker {
         model
             .validate()
             .map_err(|e| TrackError::Config(e.to_string()))?;
-        if !(config.max_gap_s > 0.0) || config.initial_position.iter().any(|v| !v.is_finite()) {
+        if config.max_gap_s.is_nan()
+            || config.max_gap_s <= 0.0
+            || config.initial_position.iter().any(|v| !v.is_finite())
+        {
             return Err(TrackError::Config(
                 "initial_position must be finite and max_gap_s positive".into(),
             ));
@@ -221,9 +224,7 @@ impl Tracker {
             };
         }
         let heading = wrap_angle(raw_heading + self.heading_offset);
-        // The posture is computed from the sample's own (raw) heading, as in training.
-        self.spec
-            .posture_into(s.orientations, raw_heading, &mut self.cur);
+        self.spec.posture_into(s.orientations, &mut self.cur);
         let mut est = Estimate {
             t: s.t,
             position: self.position,
@@ -237,7 +238,14 @@ impl Tracker {
             if dt > self.max_gap_s {
                 est.gap = true;
             } else {
-                self.spec.diff_into(&self.prev, &self.cur, dt, &mut self.diff);
+                // Features see the raw heading, as in training; the map frame adds the offset.
+                self.spec.diff_into(
+                    &self.prev,
+                    &self.cur,
+                    dt,
+                    self.prev_heading - self.heading_offset,
+                    &mut self.diff,
+                );
                 self.project();
                 let (c, d2) = self.index.nearest(&self.phi).expect("a model has clusters");
                 let v = self.predict(c);
@@ -281,10 +289,11 @@ impl Tracker {
         let mut v = [0.0; 3];
         for (a, out) in v.iter_mut().enumerate() {
             let row = &w[a * p..(a + 1) * p];
-            let mut s = 0.0;
-            for j in 0..self.d {
-                s += row[j] * self.phi[j];
-            }
+            let mut s: f64 = row[..self.d]
+                .iter()
+                .zip(&self.phi)
+                .map(|(w, x)| w * x)
+                .sum();
             if p > self.d {
                 s += row[self.d];
             }

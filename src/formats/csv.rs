@@ -34,11 +34,12 @@
 //! | `# heading_device: <device>` | [`CaptureSession::heading_device`] | the first device |
 //! | `# acceleration_frame: world\|sensor` | [`CaptureSession::acceleration_frame`] | `world` |
 //! | `# segment_lengths: hip_width=<m>,thigh=<m>,shank=<m>,foot=<m>` | [`SegmentLengths`] (all four, any order) | none |
+//! | `# initial_heading: <radians>` | [`CaptureSession::initial_heading`] (true heading at frame 0) | none |
 //! | `# device: <name>,<segment>,<convention>` | one [`Device`] per line, in session order; the Euler convention such as `ZYX` may be left out (`ZYX`) | — |
 //!
 //! Every key but `device` appears at most once, and a line with any other key is an error: there
 //! are no free comments. The writer always writes the magic line, `name`, `heading_device`,
-//! `acceleration_frame`, `segment_lengths` when the session has them, and one `device` line per
+//! `acceleration_frame`, `segment_lengths` and `initial_heading` when the session has them, and one `device` line per
 //! device.
 //!
 //! ## Header and data rows
@@ -224,6 +225,11 @@ pub fn session_to_csv(s: &CaptureSession) -> Result<String, FormatError> {
         }
         out.push('\n');
     }
+    if let Some(h) = s.initial_heading {
+        out.push_str("# initial_heading: ");
+        push_f64(&mut out, h);
+        out.push('\n');
+    }
     for d in &s.devices {
         writeln!(out, "# device: {},{},{}", d.name, d.segment, d.euler)
             .expect("writing to a String");
@@ -301,6 +307,7 @@ struct Meta {
     heading_device: Option<String>,
     acceleration_frame: Option<AccelerationFrame>,
     segment_lengths: Option<SegmentLengths>,
+    initial_heading: Option<f64>,
     devices: Vec<Device>,
 }
 
@@ -371,6 +378,15 @@ impl Meta {
                 repeated(self.segment_lengths.is_some())?;
                 self.segment_lengths = Some(read_segment_lengths(line, value)?);
             }
+            "initial_heading" => {
+                repeated(self.initial_heading.is_some())?;
+                match value.parse::<f64>() {
+                    Ok(h) => self.initial_heading = Some(h),
+                    Err(_) => {
+                        return err(format!("initial_heading: {value:?} is not a number"));
+                    }
+                }
+            }
             "device" => {
                 let parts: Vec<&str> = value.split(',').map(str::trim).collect();
                 if !(2..=3).contains(&parts.len()) {
@@ -401,7 +417,7 @@ impl Meta {
             _ => {
                 return err(format!(
                     "unknown metadata `{key}`: expected name, heading_device, \
-                     acceleration_frame, segment_lengths or device"
+                     acceleration_frame, segment_lengths, initial_heading or device"
                 ));
             }
         }
@@ -735,6 +751,7 @@ pub fn session_from_csv(text: &str) -> Result<CaptureSession, FormatError> {
         heading_device,
         acceleration_frame: meta.acceleration_frame.unwrap_or_default(),
         segment_lengths: meta.segment_lengths,
+        initial_heading: meta.initial_heading,
         frames,
     };
     session.validate()?;
