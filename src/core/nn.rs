@@ -4,8 +4,10 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Below this many points a linear scan beats the tree (fewer branches, perfect prefetching).
-const SCAN_BELOW: usize = 48;
+/// Below this many points a linear scan beats the tree (no branches to mispredict, sequential
+/// memory). Measured with the tracker benchmark: at 67 centres (the protocol-L model) the tree is
+/// about 15 % faster than a scan, so the threshold sits below that.
+const SCAN_BELOW: usize = 32;
 /// Points per leaf: scanning a handful of points is cheaper than descending another level.
 const LEAF_SIZE: usize = 8;
 
@@ -188,8 +190,8 @@ mod tests {
         let mut rng = Rng::new(11);
         for &(n, d) in &[
             (5usize, 3usize),
-            (47, 3),
-            (48, 3),
+            (SCAN_BELOW - 1, 3),
+            (SCAN_BELOW, 3),
             (300, 2),
             (2000, 3),
             (700, 4),
