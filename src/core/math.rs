@@ -99,6 +99,16 @@ impl EulerConvention {
         axes: [Axis::Z, Axis::Y, Axis::X],
     };
 
+    /// Yaw (Z), roll (X), pitch (Y): yaw first like [`EulerConvention::ZYX`], but with the
+    /// sagittal flexion about the lateral `y` axis last. The middle angle of a Tait–Bryan sequence is
+    /// the one confined to `[-pi/2, pi/2]`, near whose ends the other two are ill-conditioned (gimbal
+    /// lock); for leg segments the middle angle should be the one of smallest range, ab/adduction
+    /// about `x` (under 60 degrees in the S16 and long-walk captures), not flexion (shins and feet
+    /// pitch by up to 89 degrees, where ZYX's yaw and roll jump by tens of degrees per frame).
+    pub const ZXY: EulerConvention = EulerConvention {
+        axes: [Axis::Z, Axis::X, Axis::Y],
+    };
+
     /// Builds a convention from three distinct axes.
     pub fn new(axes: [Axis; 3]) -> Result<Self, EulerConventionError> {
         if axes[0] == axes[1] || axes[1] == axes[2] || axes[0] == axes[2] {
@@ -302,6 +312,22 @@ mod tests {
         assert!((yaw[0] - 0.5).abs() < 1e-12 && yaw[1].abs() < 1e-12 && yaw[2].abs() < 1e-12);
         let pitch = c.from_quaternion(&Axis::Y.rotation(0.35));
         assert!(pitch[0].abs() < 1e-12 && (pitch[1] - 0.35).abs() < 1e-12);
+    }
+
+    /// A segment flexed 85 degrees about its lateral axis (a shin or foot at toe-off) and then turned
+    /// by a small 2-degree rotation: ZYX's outer angles swing by tens of degrees (near gimbal lock),
+    /// ZXY's change by about the rotation itself.
+    #[test]
+    fn zxy_is_well_conditioned_for_large_flexion() {
+        let q1 = Axis::Z.rotation(0.3) * Axis::Y.rotation(85f64.to_radians());
+        let q2 = Axis::X.rotation(2f64.to_radians()) * q1;
+        let change = |c: EulerConvention| {
+            let (a, b) = (c.from_quaternion(&q1), c.from_quaternion(&q2));
+            (0..3).map(|i| wrap_angle(b[i] - a[i]).abs()).fold(0.0, f64::max).to_degrees()
+        };
+        assert!(change(EulerConvention::ZYX) > 10.0);
+        assert!(change(EulerConvention::ZXY) < 2.5, "{}", change(EulerConvention::ZXY));
+        assert_eq!(EulerConvention::ZXY.to_string(), "ZXY");
     }
 
     #[test]

@@ -87,7 +87,8 @@ pub struct VirtualSensorSpec {
     pub noise: NoisePreset,
     /// Seed of the errors.
     pub seed: u64,
-    /// Euler convention of every device.
+    /// Euler convention of every device. Default [`EulerConvention::ZXY`] (yaw, roll, pitch): yaw
+    /// first as BENCHMARK.md asks, and away from gimbal lock for the large flexion of shins and feet.
     pub euler: EulerConvention,
     /// Orientation form written to the session.
     pub form: OrientationForm,
@@ -100,7 +101,7 @@ impl Default for VirtualSensorSpec {
             heading_device: "pelvis".into(),
             noise: NoisePreset::Ideal,
             seed: 0,
-            euler: EulerConvention::ZYX,
+            euler: EulerConvention::ZXY,
             form: OrientationForm::Quat,
         }
     }
