@@ -323,10 +323,17 @@ mod tests {
         let q2 = Axis::X.rotation(2f64.to_radians()) * q1;
         let change = |c: EulerConvention| {
             let (a, b) = (c.from_quaternion(&q1), c.from_quaternion(&q2));
-            (0..3).map(|i| wrap_angle(b[i] - a[i]).abs()).fold(0.0, f64::max).to_degrees()
+            (0..3)
+                .map(|i| wrap_angle(b[i] - a[i]).abs())
+                .fold(0.0, f64::max)
+                .to_degrees()
         };
         assert!(change(EulerConvention::ZYX) > 10.0);
-        assert!(change(EulerConvention::ZXY) < 2.5, "{}", change(EulerConvention::ZXY));
+        assert!(
+            change(EulerConvention::ZXY) < 2.5,
+            "{}",
+            change(EulerConvention::ZXY)
+        );
         assert_eq!(EulerConvention::ZXY.to_string(), "ZXY");
     }
 

@@ -88,14 +88,22 @@ impl NearestIndex {
     #[inline]
     fn scan(&self, lo: usize, hi: usize, q: &[f64], best: &mut (u32, f64)) {
         let d = self.d;
-        for i in lo..hi {
-            let p = &self.points[i * d..(i + 1) * d];
-            let mut s = 0.0;
-            for k in 0..d {
-                let t = p[k] - q[k];
-                s += t * t;
+        let pts = &self.points[lo * d..hi * d];
+        let ids = &self.ids[lo..hi];
+        if d == 3 {
+            // The common case (d = 3, the paper's): fixed-size rows the compiler keeps in registers.
+            let (q0, q1, q2) = (q[0], q[1], q[2]);
+            for (p, &id) in pts.chunks_exact(3).zip(ids) {
+                let (a, b, c) = (p[0] - q0, p[1] - q1, p[2] - q2);
+                let s = a * a + b * b + c * c;
+                if s < best.1 || (s == best.1 && id < best.0) {
+                    *best = (id, s);
+                }
             }
-            let id = self.ids[i];
+            return;
+        }
+        for (p, &id) in pts.chunks_exact(d).zip(ids) {
+            let s: f64 = p.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum();
             if s < best.1 || (s == best.1 && id < best.0) {
                 *best = (id, s);
             }
