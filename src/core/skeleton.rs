@@ -6,10 +6,12 @@
 //! frame into global joint positions and rotations in the posetrack world frame (Z up, facing `+x`,
 //! see [`super::math`]).
 //!
-//! Rotations are *rest-relative*: a joint's global rotation is the rotation that carries its rest
-//! pose to the current pose (identity in the rest pose). That is what a body-worn device aligned with
-//! the world in the rest pose reads, and it does not depend on how an importer chose the bone's local
-//! axes, so BVH and ASF/AMC copies of the same capture agree.
+//! Rotations follow the BVH convention: a joint's global rotation is the rotation from the skeleton's
+//! all-zero pose (every joint frame aligned with the source axes) to the current pose. That is what
+//! a body-worn device aligned with the world in that pose reads. The ASF/AMC importer converts CMU's
+//! bone axes into the same convention, as CMU's own BVH conversion did, so the BVH and ASF/AMC
+//! copies of one capture agree; skeletons with different zero poses (the SNU retargeted one) read
+//! different globals for the same physical pose, which is why one model serves one skeleton.
 
 use super::math::{y_up_rotation_to_world, y_up_to_world};
 use nalgebra::{UnitQuaternion, Vector3};
