@@ -113,7 +113,13 @@ fn protocol_l_model(features: FeatureEncoding) -> TranslationModel {
         .map(|p| protocols::load_session(p, &opts).expect("S16 trial"))
         .collect();
     let refs: Vec<&CaptureSession> = sessions.iter().collect();
-    train(&refs, &TrainParams::default().features(features)).unwrap()
+    train(
+        &refs,
+        &TrainParams::default()
+            .features(features)
+            .latent_dim(features.default_latent_dim()),
+    )
+    .unwrap()
 }
 
 /// Runs the tracker over `frames` as one stream, restarting when they run out.

@@ -17,7 +17,9 @@ fn protocol_l(features: FeatureEncoding) -> posetrack::protocols::Report {
     let evals = run_splits(
         &splits,
         &LoadOptions::with_noise(NoisePreset::Mems, 0),
-        &TrainParams::default().features(features),
+        &TrainParams::default()
+            .features(features)
+            .latent_dim(features.default_latent_dim()),
     )
     .unwrap();
     let r = report(&evals);
@@ -65,11 +67,9 @@ fn with_kinematic_features_the_median_pde_is_at_most_3_percent() {
     );
 }
 
-/// The engine issue's target for the worst long walk. Not met yet: `walk_normal_left_135` ends at
-/// 12.7 % (the independent implementation of BENCHMARK.md scores 12.9 %); kept visible here rather
-/// than weakened, and recorded as open in the issue.
+/// The engine issue's target for the worst long walk (BENCHMARK.md's reference implementation
+/// scores 12.9 %).
 #[test]
-#[ignore = "open target of issue 2: kinematic max PDE is 12.7 %, the target 10 %"]
 fn with_kinematic_features_the_max_pde_is_at_most_10_percent() {
     let r = protocol_l(FeatureEncoding::Kinematic);
     let m = &r.summary.manifold;

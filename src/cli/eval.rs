@@ -28,9 +28,9 @@ pub struct EvalArgs {
     /// Posture encoding.
     #[arg(long, default_value = "euler")]
     features: FeatureEncoding,
-    /// Latent dimension d.
-    #[arg(long, default_value_t = 3)]
-    latent_dim: usize,
+    /// Latent dimension d (default: 3 for euler, the paper's; 6 for kinematic).
+    #[arg(long)]
+    latent_dim: Option<usize>,
     /// Number of clusters (default: --cluster-fraction of the training points).
     #[arg(long, conflicts_with = "cluster_fraction")]
     clusters: Option<usize>,
@@ -70,7 +70,9 @@ impl EvalArgs {
     fn params(&self) -> TrainParams {
         TrainParams {
             features: self.features,
-            latent_dim: self.latent_dim,
+            latent_dim: self
+                .latent_dim
+                .unwrap_or(self.features.default_latent_dim()),
             clusters: match self.clusters {
                 Some(k) => ClusterCount::Fixed(k),
                 None => ClusterCount::Fraction(self.cluster_fraction),

@@ -4,10 +4,13 @@
 //!   concatenated; differences are wrapped to `[-pi, pi]` (footnote 1).
 //! - `kinematic` (beyond the paper): the positions of the hips, knees, ankles and toe joints relative
 //!   to the pelvis, by forward kinematics from the orientations of the devices on the seven
-//!   lower-body segments and the subject's [`SegmentLengths`]. The difference of two postures is
-//!   expressed in the heading frame at the start of the interval, as the translation is: taking each
-//!   posture in its own heading frame would add the heading's sample-to-sample noise (rotating
-//!   joints up to a metre from the pelvis) to every difference.
+//!   lower-body segments and the subject's [`SegmentLengths`], each posture in its own heading frame
+//!   (the yaw of the heading device's own orientation, so the articulation of the legs is separated
+//!   from the turning of the whole body), plus one turn-rate entry: the heading device's yaw change
+//!   per second times the leg length (thigh + shank), the speed at which turning alone swings a foot,
+//!   in the same m/s as the joint velocities. Without that entry, turning in place (legs stepping
+//!   round a still pelvis) looks like walking; with world-axis positions instead, the body's turning
+//!   and the legs' stride are mixed in every joint's displacement.
 //!
 //! A [`FeatureSpec`] is fixed at training time and stored in the model, so tracking computes exactly
 //! the features that training did. Its per-sample functions write into caller buffers and allocate
@@ -29,6 +32,19 @@ pub enum FeatureEncoding {
     Euler,
     /// Lower-body joint positions in the heading frame.
     Kinematic,
+}
+
+impl FeatureEncoding {
+    /// The latent dimension d to use when none is given: the paper's 3 for `euler`; 6 for
+    /// `kinematic`, whose 25 entries (two legs' joints in three axes and the turn rate) carry more
+    /// independent motion than 3 components hold (on protocol L, mems, seeds 0-4, d = 5 to 7 all
+    /// beat d = 3).
+    pub fn default_latent_dim(self) -> usize {
+        match self {
+            FeatureEncoding::Euler => 3,
+            FeatureEncoding::Kinematic => 6,
+        }
+    }
 }
 
 impl fmt::Display for FeatureEncoding {
@@ -67,6 +83,9 @@ pub const KINEMATIC_SEGMENTS: [(&str, &[&str]); 7] = [
 
 /// Number of joints in the kinematic posture vector (two hips, knees, ankles, toes).
 pub const KINEMATIC_JOINTS: usize = 8;
+
+/// Length of the kinematic posture vector: the joints' positions and the heading.
+pub const KINEMATIC_DIM: usize = 3 * KINEMATIC_JOINTS + 1;
 
 /// Why features cannot be computed for a session.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
@@ -156,7 +175,7 @@ impl FeatureSpec {
     pub fn dim(&self) -> usize {
         match self.encoding {
             FeatureEncoding::Euler => 3 * self.devices.len(),
-            FeatureEncoding::Kinematic => 3 * KINEMATIC_JOINTS,
+            FeatureEncoding::Kinematic => KINEMATIC_DIM,
         }
     }
 
@@ -176,7 +195,8 @@ impl FeatureSpec {
     }
 
     /// Writes the posture vector of one sample into `out` (length [`FeatureSpec::dim`]): Euler
-    /// angles, or pelvis-relative joint positions in world axes. No allocation.
+    /// angles, or pelvis-relative joint positions in the heading device's own heading frame followed
+    /// by that heading (radians). No allocation.
     pub fn posture_into(&self, orientations: &[Orientation], out: &mut [f64]) {
         match self.encoding {
             FeatureEncoding::Euler => {
@@ -198,6 +218,13 @@ impl FeatureSpec {
                 let thigh = Vector3::new(0.0, 0.0, -len.thigh);
                 let shank = Vector3::new(0.0, 0.0, -len.shank);
                 let foot = Vector3::new(len.foot, 0.0, 0.0);
+                let hd = self.heading_device;
+                let yaw = orientations[hd]
+                    .to_quaternion(&self.devices[hd].euler)
+                    .map(|q| super::math::heading_of(&q))
+                    .unwrap_or(0.0);
+                // Into the heading frame: a rotation by -yaw about the vertical.
+                let to_heading = super::math::Axis::Z.rotation(-yaw);
                 let mut k = 0;
                 for (side, base) in [(1.0, 1usize), (-1.0, 4usize)] {
                     let hip = pelvis * Vector3::new(0.0, side * 0.5 * len.hip_width, 0.0);
@@ -205,19 +232,24 @@ impl FeatureSpec {
                     let ankle = knee + q(base + 1) * shank;
                     let toe = ankle + q(base + 2) * foot;
                     for j in [hip, knee, ankle, toe] {
+                        let j = to_heading * j;
                         out[k..k + 3].copy_from_slice(&[j.x, j.y, j.z]);
                         k += 3;
                     }
                 }
+                out[k] = yaw;
             }
         }
     }
 
     /// Writes the posture difference `(cur - prev) / dt` into `out`: angle differences wrapped to
-    /// `[-pi, pi]` for the Euler encoding; joint displacements rotated into the heading frame of the
-    /// interval's start (`heading`) for the kinematic one.
+    /// `[-pi, pi]` for the Euler encoding; for the kinematic one, the joint displacements (each
+    /// posture already in its own heading frame) and the wrapped heading change times the leg length.
+    /// `heading` (the interval's start) is not needed by either encoding: both are invariant to the
+    /// heading by construction.
     #[inline]
     pub fn diff_into(&self, prev: &[f64], cur: &[f64], dt: f64, heading: f64, out: &mut [f64]) {
+        let _ = heading;
         let inv = 1.0 / dt;
         match self.encoding {
             FeatureEncoding::Euler => {
@@ -226,17 +258,12 @@ impl FeatureSpec {
                 }
             }
             FeatureEncoding::Kinematic => {
-                let (sn, cs) = (-heading).sin_cos();
-                for ((o, p), c) in out
-                    .chunks_exact_mut(3)
-                    .zip(prev.chunks_exact(3))
-                    .zip(cur.chunks_exact(3))
-                {
-                    let (dx, dy) = ((c[0] - p[0]) * inv, (c[1] - p[1]) * inv);
-                    o[0] = cs * dx - sn * dy;
-                    o[1] = sn * dx + cs * dy;
-                    o[2] = (c[2] - p[2]) * inv;
+                let n = 3 * KINEMATIC_JOINTS;
+                for ((o, p), c) in out[..n].iter_mut().zip(&prev[..n]).zip(&cur[..n]) {
+                    *o = (c - p) * inv;
                 }
+                let len = self.segment_lengths.expect("kinematic spec has lengths");
+                out[n] = wrap_angle(cur[n] - prev[n]) * inv * (len.thigh + len.shank);
             }
         }
     }
@@ -279,20 +306,20 @@ mod tests {
     fn kinematic_posture_of_the_rest_pose() {
         let s = seven_device_session();
         let spec = FeatureSpec::for_session(FeatureEncoding::Kinematic, &s).unwrap();
-        assert_eq!(spec.dim(), 24);
-        let mut out = vec![0.0; 24];
+        assert_eq!(spec.dim(), 25);
+        let mut out = vec![0.0; 25];
         spec.posture_into(&s.frames[0].orientations, &mut out);
         let expect = [
             0.0, 0.1, 0.0, 0.0, 0.1, -0.4, 0.0, 0.1, -0.8, 0.1, 0.1, -0.8, 0.0, -0.1, 0.0, 0.0,
-            -0.1, -0.4, 0.0, -0.1, -0.8, 0.1, -0.1, -0.8,
+            -0.1, -0.4, 0.0, -0.1, -0.8, 0.1, -0.1, -0.8, 0.0,
         ];
         for (a, b) in out.iter().zip(expect) {
             assert!((a - b).abs() < 1e-12, "{out:?}");
         }
     }
 
-    /// Turning the whole body by a yaw h and giving heading h leaves the kinematic posture
-    /// difference unchanged: it is expressed in the heading frame of the interval's start.
+    /// Turning the whole body by a yaw h leaves the kinematic posture difference unchanged: each
+    /// posture is in its own heading frame and the turn rate is a difference of headings.
     #[test]
     fn kinematic_differences_are_in_the_heading_frame() {
         let s = seven_device_session();
@@ -308,7 +335,7 @@ mod tests {
                     Orientation::Quat(crate::core::math::quat_to_wxyz(&q))
                 })
                 .collect();
-            let mut out = vec![0.0; 24];
+            let mut out = vec![0.0; 25];
             spec.posture_into(&o, &mut out);
             out
         };
@@ -321,12 +348,23 @@ mod tests {
             posture(Axis::Z.rotation(h), 0.0),
             posture(Axis::Z.rotation(h), 0.6),
         );
-        let (mut da, mut db) = (vec![0.0; 24], vec![0.0; 24]);
+        let (mut da, mut db) = (vec![0.0; 25], vec![0.0; 25]);
         spec.diff_into(&a0, &a1, 0.5, 0.0, &mut da);
         spec.diff_into(&b0, &b1, 0.5, h, &mut db);
         for (x, y) in da.iter().zip(&db) {
             assert!((x - y).abs() < 1e-12);
         }
+        assert!(da[24].abs() < 1e-12);
+        // Turning by 0.2 rad over 0.5 s gives a turn-rate entry of 0.4 rad/s times the leg length
+        // (0.8 m), and across the +-pi seam the heading change is still the short way round.
+        let (c0, c1) = (
+            posture(Axis::Z.rotation(3.0), 0.0),
+            posture(Axis::Z.rotation(3.2), 0.0),
+        );
+        let mut dc = vec![0.0; 25];
+        spec.diff_into(&c0, &c1, 0.5, 3.0, &mut dc);
+        assert!((dc[24] - 0.4 * 0.8).abs() < 1e-9, "{}", dc[24]);
+        assert!(dc[..24].iter().all(|v| v.abs() < 1e-9));
         // Bending the hip 0.6 rad swings the left knee forward by 0.4 sin(0.6) and up by
         // 0.4 (1 - cos 0.6), over 0.5 s.
         assert!((da[3] - 0.4 * 0.6f64.sin() / 0.5).abs() < 1e-12);
