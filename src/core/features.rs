@@ -182,16 +182,16 @@ impl FeatureSpec {
     /// The heading of a sample: the explicit one if given, else the yaw of the heading device.
     #[inline]
     pub fn heading(&self, orientations: &[Orientation], heading: Option<f64>) -> f64 {
-        match heading {
-            Some(h) => h,
-            None => {
-                let d = self.heading_device;
-                orientations[d]
-                    .to_quaternion(&self.devices[d].euler)
-                    .map(|q| super::math::heading_of(&q))
-                    .unwrap_or(f64::NAN)
-            }
-        }
+        heading
+            .or_else(|| self.device_yaw(orientations))
+            .unwrap_or(f64::NAN)
+    }
+
+    /// The yaw of the heading device's orientation.
+    #[inline]
+    fn device_yaw(&self, orientations: &[Orientation]) -> Option<f64> {
+        let d = self.heading_device;
+        orientations[d].yaw(&self.devices[d].euler)
     }
 
     /// Writes the posture vector of one sample into `out` (length [`FeatureSpec::dim`]): Euler
@@ -218,11 +218,11 @@ impl FeatureSpec {
                 let thigh = Vector3::new(0.0, 0.0, -len.thigh);
                 let shank = Vector3::new(0.0, 0.0, -len.shank);
                 let foot = Vector3::new(len.foot, 0.0, 0.0);
-                let hd = self.heading_device;
-                let yaw = orientations[hd]
-                    .to_quaternion(&self.devices[hd].euler)
-                    .map(|q| super::math::heading_of(&q))
-                    .unwrap_or(0.0);
+                let yaw = if self.heading_device == idx[0] {
+                    super::math::heading_of(&pelvis)
+                } else {
+                    self.device_yaw(orientations).unwrap_or(0.0)
+                };
                 // Into the heading frame: a rotation by -yaw about the vertical.
                 let to_heading = super::math::Axis::Z.rotation(-yaw);
                 let mut k = 0;
@@ -245,11 +245,9 @@ impl FeatureSpec {
     /// Writes the posture difference `(cur - prev) / dt` into `out`: angle differences wrapped to
     /// `[-pi, pi]` for the Euler encoding; for the kinematic one, the joint displacements (each
     /// posture already in its own heading frame) and the wrapped heading change times the leg length.
-    /// `heading` (the interval's start) is not needed by either encoding: both are invariant to the
-    /// heading by construction.
+    /// Both are invariant to the heading by construction.
     #[inline]
-    pub fn diff_into(&self, prev: &[f64], cur: &[f64], dt: f64, heading: f64, out: &mut [f64]) {
-        let _ = heading;
+    pub fn diff_into(&self, prev: &[f64], cur: &[f64], dt: f64, out: &mut [f64]) {
         let inv = 1.0 / dt;
         match self.encoding {
             FeatureEncoding::Euler => {
@@ -349,8 +347,8 @@ mod tests {
             posture(Axis::Z.rotation(h), 0.6),
         );
         let (mut da, mut db) = (vec![0.0; 25], vec![0.0; 25]);
-        spec.diff_into(&a0, &a1, 0.5, 0.0, &mut da);
-        spec.diff_into(&b0, &b1, 0.5, h, &mut db);
+        spec.diff_into(&a0, &a1, 0.5, &mut da);
+        spec.diff_into(&b0, &b1, 0.5, &mut db);
         for (x, y) in da.iter().zip(&db) {
             assert!((x - y).abs() < 1e-12);
         }
@@ -362,7 +360,7 @@ mod tests {
             posture(Axis::Z.rotation(3.2), 0.0),
         );
         let mut dc = vec![0.0; 25];
-        spec.diff_into(&c0, &c1, 0.5, 3.0, &mut dc);
+        spec.diff_into(&c0, &c1, 0.5, &mut dc);
         assert!((dc[24] - 0.4 * 0.8).abs() < 1e-9, "{}", dc[24]);
         assert!(dc[..24].iter().all(|v| v.abs() < 1e-9));
         // Bending the hip 0.6 rad swings the left knee forward by 0.4 sin(0.6) and up by
@@ -378,7 +376,7 @@ mod tests {
         let prev = [3.1, 0.0, 0.0, -3.1, 0.0, 0.0];
         let cur = [-3.1, 0.0, 0.0, 3.1, 0.0, 0.0];
         let mut out = [0.0; 6];
-        spec.diff_into(&prev, &cur, 0.5, 0.0, &mut out);
+        spec.diff_into(&prev, &cur, 0.5, &mut out);
         let step = 2.0 * std::f64::consts::PI - 6.2;
         assert!((out[0] - step / 0.5).abs() < 1e-12);
         assert!((out[3] + step / 0.5).abs() < 1e-12);

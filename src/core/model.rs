@@ -389,7 +389,7 @@ pub fn training_pairs(
             if dt > max_gap_s {
                 gaps += 1;
             } else {
-                spec.diff_into(&prev, &cur, dt, h_prev, &mut diff);
+                spec.diff_into(&prev, &cur, dt, &mut diff);
                 dpi.extend_from_slice(&diff);
                 let (pa, pb) = (
                     a.position.expect("validated"),

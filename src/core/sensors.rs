@@ -7,7 +7,7 @@
 //! a consumer MEMS unit, drawn from a generator seeded by the seed and the session name, so a seed
 //! reproduces the same session exactly.
 
-use super::baseline::true_root_acceleration;
+use super::baseline::{GRAVITY, true_root_acceleration};
 use super::math::{EulerConvention, heading_of, quat_to_wxyz};
 use super::rng::Rng;
 use super::session::{
@@ -23,9 +23,6 @@ use std::str::FromStr;
 pub const DEFAULT_DEVICES: [&str; 7] = [
     "pelvis", "lfemur", "rfemur", "ltibia", "rtibia", "lfoot", "rfoot",
 ];
-
-/// Standard gravity as BENCHMARK.md uses it for the tilt leak, m/s^2.
-const GRAVITY: f64 = 9.81;
 
 /// Sensor error presets.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]

@@ -57,6 +57,12 @@ impl Orientation {
         }
     }
 
+    /// The heading (yaw of the forward axis, see [`heading_of`]) of this orientation; `None` when
+    /// it is not a valid rotation.
+    pub fn yaw(&self, conv: &EulerConvention) -> Option<f64> {
+        self.to_quaternion(conv).map(|q| heading_of(&q))
+    }
+
     /// The Euler angles in `conv` (converted from a quaternion if need be).
     pub fn to_euler(&self, conv: &EulerConvention) -> [f64; 3] {
         match self {
@@ -276,13 +282,9 @@ impl CaptureSession {
     /// Assumes a validated session.
     pub fn heading(&self, i: usize) -> f64 {
         let f = &self.frames[i];
-        if let Some(h) = f.heading {
-            return h;
-        }
         let d = self.heading_device_index().unwrap_or(0);
-        f.orientations[d]
-            .to_quaternion(&self.devices[d].euler)
-            .map(|q| heading_of(&q))
+        f.heading
+            .or_else(|| f.orientations[d].yaw(&self.devices[d].euler))
             .unwrap_or(f64::NAN)
     }
 

@@ -238,14 +238,8 @@ impl Tracker {
             if dt > self.max_gap_s {
                 est.gap = true;
             } else {
-                // Features see the raw heading, as in training; the map frame adds the offset.
-                self.spec.diff_into(
-                    &self.prev,
-                    &self.cur,
-                    dt,
-                    self.prev_heading - self.heading_offset,
-                    &mut self.diff,
-                );
+                self.spec
+                    .diff_into(&self.prev, &self.cur, dt, &mut self.diff);
                 self.project();
                 let (c, d2) = self.index.nearest(&self.phi).expect("a model has clusters");
                 let v = self.predict(c);
