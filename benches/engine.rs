@@ -78,11 +78,7 @@ fn synthetic_session(frames: usize, seed: u64) -> CaptureSession {
             "pelvis", "lfemur", "rfemur", "ltibia", "rtibia", "lfoot", "rfoot",
         ]
         .iter()
-        .map(|n| Device {
-            name: n.to_string(),
-            segment: n.to_string(),
-            euler: EulerConvention::ZYX,
-        })
+        .map(|n| Device::on_segment(n, EulerConvention::ZYX))
         .collect(),
         heading_device: "pelvis".into(),
         acceleration_frame: AccelerationFrame::World,

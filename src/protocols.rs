@@ -17,16 +17,6 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-/// Environment variable naming the data directory (default `../shared/data`).
-pub const DATA_DIR_ENV: &str = "POSETRACK_DATA";
-
-/// The data directory: `$POSETRACK_DATA`, else `../shared/data` relative to the working directory.
-pub fn default_data_dir() -> PathBuf {
-    std::env::var_os(DATA_DIR_ENV)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("../shared/data"))
-}
-
 /// Folder of the 58 retargeted subject-16 trials, relative to the data directory.
 pub const S16_DIR: &str = "cmu/subject16_snu_retargeted_30fps";
 /// Folder of the 8 long walks, relative to the data directory.
@@ -330,13 +320,13 @@ pub fn train_and_evaluate(
 
 /// Loads files once each, however many splits use them.
 #[derive(Default)]
-pub struct SessionCache {
+struct SessionCache {
     sessions: HashMap<PathBuf, CaptureSession>,
 }
 
 impl SessionCache {
     /// The session of `path`, loading it on first use.
-    pub fn get(&mut self, path: &Path, opts: &LoadOptions) -> Result<&CaptureSession, LoadError> {
+    fn get(&mut self, path: &Path, opts: &LoadOptions) -> Result<&CaptureSession, LoadError> {
         if !self.sessions.contains_key(path) {
             let s = load_session(path, opts)?;
             self.sessions.insert(path.to_path_buf(), s);
@@ -345,28 +335,41 @@ impl SessionCache {
     }
 }
 
-/// Runs every split: trains on its training files and evaluates its test files. The evaluations
-/// of all splits are returned in order (for B, one per held-out trial).
+/// What [`run_splits`] produces.
+#[derive(Clone, Debug)]
+pub struct SplitsRun {
+    /// The evaluations of all splits, in order (for B, one per held-out trial).
+    pub evaluations: Vec<TrialEvaluation>,
+    /// The model trained on the last split's training files.
+    pub last_model: TranslationModel,
+}
+
+/// Runs every split: trains on its training files and evaluates its test files.
 pub fn run_splits(
     splits: &[Split],
     opts: &LoadOptions,
     params: &TrainParams,
-) -> Result<Vec<TrialEvaluation>, RunError> {
+) -> Result<SplitsRun, RunError> {
     let mut cache = SessionCache::default();
     for s in splits {
         for p in s.train.iter().chain(&s.test) {
             cache.get(p, opts)?;
         }
     }
-    let mut out = Vec::new();
+    let mut evaluations = Vec::new();
+    let mut last_model = None;
     for s in splits {
         let train: Vec<&CaptureSession> = s.train.iter().map(|p| &cache.sessions[p]).collect();
         let test: Vec<&CaptureSession> = s.test.iter().map(|p| &cache.sessions[p]).collect();
         if test.is_empty() {
             return Err(RunError::NoTests);
         }
-        let (_, evals) = train_and_evaluate(&train, &test, params)?;
-        out.extend(evals);
+        let (model, evals) = train_and_evaluate(&train, &test, params)?;
+        evaluations.extend(evals);
+        last_model = Some(model);
     }
-    Ok(out)
+    Ok(SplitsRun {
+        evaluations,
+        last_model: last_model.ok_or(RunError::NoTests)?,
+    })
 }

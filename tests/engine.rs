@@ -94,11 +94,7 @@ impl PiecewiseLinear {
             name: format!("synthetic-{seed}"),
             devices: ["a", "b"]
                 .iter()
-                .map(|n| Device {
-                    name: n.to_string(),
-                    segment: n.to_string(),
-                    euler: EulerConvention::ZYX,
-                })
+                .map(|n| Device::on_segment(n, EulerConvention::ZYX))
                 .collect(),
             heading_device: "a".into(),
             acceleration_frame: AccelerationFrame::World,

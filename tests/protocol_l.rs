@@ -21,7 +21,8 @@ fn protocol_l(features: FeatureEncoding) -> posetrack::protocols::Report {
             .features(features)
             .latent_dim(features.default_latent_dim()),
     )
-    .unwrap();
+    .unwrap()
+    .evaluations;
     let r = report(&evals);
     for t in &r.trials {
         eprintln!(

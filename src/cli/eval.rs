@@ -2,9 +2,9 @@
 
 use crate::core::eval::TrialEvaluation;
 use crate::core::features::FeatureEncoding;
-use crate::core::model::{ClusterCount, TrainParams, train};
+use crate::core::model::{ClusterCount, TrainParams};
 use crate::core::sensors::NoisePreset;
-use crate::protocols::{self, LoadOptions, Protocol, Report, SessionCache, Split};
+use crate::protocols::{self, LoadOptions, Protocol, Report, Split};
 use clap::Args;
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -99,16 +99,10 @@ pub fn run(args: EvalArgs) -> Result<(), Box<dyn std::error::Error>> {
             test: args.test.clone(),
         }],
     };
-    let evals = protocols::run_splits(&splits, &opts, &params)?;
+    let run = protocols::run_splits(&splits, &opts, &params)?;
+    let evals = run.evaluations;
     if let Some(path) = &args.save_model {
-        let mut cache = SessionCache::default();
-        let last = splits.last().expect("at least one split");
-        let mut train_sessions = Vec::new();
-        for p in &last.train {
-            train_sessions.push(cache.get(p, &opts)?.clone());
-        }
-        let refs: Vec<_> = train_sessions.iter().collect();
-        std::fs::write(path, train(&refs, &params)?.to_json())?;
+        std::fs::write(path, run.last_model.to_json())?;
     }
     if let Some(dir) = &args.curves {
         write_curves(dir, &evals)?;

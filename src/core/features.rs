@@ -280,11 +280,7 @@ mod tests {
         ];
         s.devices = segs
             .iter()
-            .map(|n| Device {
-                name: n.to_string(),
-                segment: n.to_string(),
-                euler: EulerConvention::ZYX,
-            })
+            .map(|n| Device::on_segment(n, EulerConvention::ZYX))
             .collect();
         for f in &mut s.frames {
             f.orientations = vec![Orientation::Quat([1.0, 0.0, 0.0, 0.0]); 7];

@@ -256,11 +256,7 @@ pub fn synthesize(
         devices: spec
             .devices
             .iter()
-            .map(|d| Device {
-                name: d.clone(),
-                segment: d.clone(),
-                euler: spec.euler,
-            })
+            .map(|d| Device::on_segment(d, spec.euler))
             .collect(),
         heading_device: spec.heading_device.clone(),
         acceleration_frame: AccelerationFrame::World,

@@ -32,6 +32,17 @@ pub struct Device {
     pub euler: EulerConvention,
 }
 
+impl Device {
+    /// A device named after the segment it is strapped to.
+    pub fn on_segment(segment: &str, euler: EulerConvention) -> Device {
+        Device {
+            name: segment.to_string(),
+            segment: segment.to_string(),
+            euler,
+        }
+    }
+}
+
 /// One device orientation: the rotation from the device frame to the world frame.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
