@@ -4,10 +4,14 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Below this many points a linear scan beats the tree (no branches to mispredict, sequential
-/// memory). Measured with the tracker benchmark: at 67 centres (the protocol-L model) the tree is
-/// about 15 % faster than a scan, so the threshold sits below that.
-const SCAN_BELOW: usize = 32;
+/// Below this many points a linear scan beats the tree. The scan runs over a column-major copy of
+/// the points in four independent lanes with no data-dependent branches, so it vectorises and never
+/// mispredicts; the tree's descent mispredicts about every other node. Measured with the tracker
+/// benchmark (`cargo bench --bench engine -- tracker_step`): at 67 centres (the protocol-L model)
+/// this scan is well ahead of the tree (BENCHMARKS.md); at 2,000 the tree wins by far.
+const SCAN_BELOW: usize = 256;
+/// Lanes of the column scan.
+const LANES: usize = 4;
 /// Points per leaf: scanning a handful of points is cheaper than descending another level.
 const LEAF_SIZE: usize = 8;
 
@@ -31,6 +35,11 @@ pub struct NearestIndex {
     /// Original index of each point in tree order.
     ids: Vec<u32>,
     nodes: Vec<Node>,
+    /// For a scanned (tree-less) index: the points column-major, each column padded with `+inf`
+    /// to a multiple of [`LANES`] (padding never wins).
+    columns: Vec<f64>,
+    /// Padded column length.
+    stride: usize,
 }
 
 impl NearestIndex {
@@ -50,12 +59,26 @@ impl NearestIndex {
         for &i in &ids {
             permuted.extend_from_slice(&points[i as usize * d..(i as usize + 1) * d]);
         }
+        let (columns, stride) = if nodes.is_empty() {
+            let stride = n.div_ceil(LANES) * LANES;
+            let mut cols = vec![f64::INFINITY; stride * d];
+            for (i, p) in points.chunks_exact(d).enumerate() {
+                for (k, v) in p.iter().enumerate() {
+                    cols[k * stride + i] = *v;
+                }
+            }
+            (cols, stride)
+        } else {
+            (Vec::new(), 0)
+        };
         NearestIndex {
             d,
             n,
             points: permuted,
             ids,
             nodes,
+            columns,
+            stride,
         }
     }
 
@@ -76,13 +99,83 @@ impl NearestIndex {
         if self.n == 0 {
             return None;
         }
-        let mut best = (u32::MAX, f64::INFINITY);
         if self.nodes.is_empty() {
-            self.scan(0, self.n, q, &mut best);
-        } else {
-            self.descend(0, q, &mut best);
+            return Some(self.scan_columns(q));
         }
+        let mut best = (u32::MAX, f64::INFINITY);
+        self.descend(0, q, &mut best);
         Some((best.0 as usize, best.1))
+    }
+
+    /// Nearest point by a full scan of the column-major copy. Lane `j` sees the points `i` with
+    /// `i % LANES == j` in increasing order and keeps a strictly smaller distance only, so each lane
+    /// holds its lowest-index minimum; the lanes are merged with ties to the lower index. The
+    /// distance is the same sum `(p0-q0)^2 + (p1-q1)^2 + ...` in the same order as the tree's, so
+    /// both give bit-identical answers.
+    #[inline]
+    fn scan_columns(&self, q: &[f64]) -> (usize, f64) {
+        match self.d {
+            1 => self.scan_columns_fixed::<1>(q),
+            2 => self.scan_columns_fixed::<2>(q),
+            3 => self.scan_columns_fixed::<3>(q),
+            4 => self.scan_columns_fixed::<4>(q),
+            5 => self.scan_columns_fixed::<5>(q),
+            6 => self.scan_columns_fixed::<6>(q),
+            7 => self.scan_columns_fixed::<7>(q),
+            8 => self.scan_columns_fixed::<8>(q),
+            _ => self.scan_columns_any(q),
+        }
+    }
+
+    /// The column scan for a latent size known at compile time: the query and the column offsets
+    /// stay in registers and the inner loops unroll.
+    #[inline]
+    fn scan_columns_fixed<const D: usize>(&self, q: &[f64]) -> (usize, f64) {
+        let stride = self.stride;
+        let q: [f64; D] = q[..D].try_into().expect("query of length d");
+        let cols: [&[f64]; D] =
+            std::array::from_fn(|k| &self.columns[k * stride..(k + 1) * stride]);
+        let mut best_s = [f64::INFINITY; LANES];
+        let mut best_i = [u32::MAX; LANES];
+        for c in 0..stride / LANES {
+            let base = c * LANES;
+            let mut s = [0.0f64; LANES];
+            for k in 0..D {
+                let col: &[f64; LANES] = cols[k][base..base + LANES].try_into().expect("lane");
+                for j in 0..LANES {
+                    let a = col[j] - q[k];
+                    s[j] += a * a;
+                }
+            }
+            for j in 0..LANES {
+                let better = s[j] < best_s[j];
+                best_s[j] = if better { s[j] } else { best_s[j] };
+                best_i[j] = if better { (base + j) as u32 } else { best_i[j] };
+            }
+        }
+        merge_lanes(best_s, best_i)
+    }
+
+    fn scan_columns_any(&self, q: &[f64]) -> (usize, f64) {
+        let stride = self.stride;
+        let mut best_s = [f64::INFINITY; LANES];
+        let mut best_i = [u32::MAX; LANES];
+        for base in (0..stride).step_by(LANES) {
+            let mut s = [0.0f64; LANES];
+            for (k, &qk) in q.iter().enumerate().take(self.d) {
+                let col = &self.columns[k * stride + base..k * stride + base + LANES];
+                for j in 0..LANES {
+                    let a = col[j] - qk;
+                    s[j] += a * a;
+                }
+            }
+            for j in 0..LANES {
+                let better = s[j] < best_s[j];
+                best_s[j] = if better { s[j] } else { best_s[j] };
+                best_i[j] = if better { (base + j) as u32 } else { best_i[j] };
+            }
+        }
+        merge_lanes(best_s, best_i)
     }
 
     #[inline]
@@ -128,6 +221,18 @@ impl NearestIndex {
             self.descend(far as usize, q, best);
         }
     }
+}
+
+/// Merges the lanes' minima: the smallest distance, ties to the lower index.
+#[inline]
+fn merge_lanes(best_s: [f64; LANES], best_i: [u32; LANES]) -> (usize, f64) {
+    let mut best = (best_i[0], best_s[0]);
+    for j in 1..LANES {
+        if best_s[j] < best.1 || (best_s[j] == best.1 && best_i[j] < best.0) {
+            best = (best_i[j], best_s[j]);
+        }
+    }
+    (best.0 as usize, best.1)
 }
 
 fn build(
@@ -192,13 +297,16 @@ mod tests {
     }
 
     /// The tree and a plain scan agree on every query, for sizes on both sides of the scan
-    /// threshold, in 2 to 4 dimensions, including exact duplicates and queries on a point.
+    /// threshold, in 2 to 10 dimensions (the scan has fixed-size paths up to 8), including exact duplicates and queries on a point.
     #[test]
     fn tree_agrees_with_a_plain_scan() {
         let mut rng = Rng::new(11);
         for &(n, d) in &[
             (5usize, 3usize),
             (SCAN_BELOW - 1, 3),
+            (100, 2),
+            (67, 6),
+            (50, 10),
             (SCAN_BELOW, 3),
             (300, 2),
             (2000, 3),

@@ -259,8 +259,41 @@ impl Tracker {
         Ok(est)
     }
 
+    /// `phi = x B` (equation 11), with `x` the posture change (less the mean when centring).
+    /// Latent sizes up to 8 accumulate in registers: a loop over `phi` in memory would chain
+    /// every multiply-add through a store and a reload, which measured as the step's hot spot.
     #[inline]
     fn project(&mut self) {
+        match self.d {
+            1 => self.project_fixed::<1>(),
+            2 => self.project_fixed::<2>(),
+            3 => self.project_fixed::<3>(),
+            4 => self.project_fixed::<4>(),
+            5 => self.project_fixed::<5>(),
+            6 => self.project_fixed::<6>(),
+            7 => self.project_fixed::<7>(),
+            8 => self.project_fixed::<8>(),
+            _ => self.project_any(),
+        }
+    }
+
+    #[inline]
+    fn project_fixed<const D: usize>(&mut self) {
+        let mut acc = [0.0f64; D];
+        for (r, row) in self.basis.chunks_exact(D).enumerate().take(self.dim) {
+            let x = if self.centre_input {
+                self.diff[r] - self.mean[r]
+            } else {
+                self.diff[r]
+            };
+            for (o, b) in acc.iter_mut().zip(row) {
+                *o += x * b;
+            }
+        }
+        self.phi.copy_from_slice(&acc);
+    }
+
+    fn project_any(&mut self) {
         let d = self.d;
         self.phi.iter_mut().for_each(|v| *v = 0.0);
         for r in 0..self.dim {
