@@ -7,9 +7,16 @@
 //!   and the metrics of `BENCHMARK.md`.
 //! - [`formats`]: readers and writers of files: BVH, ASF/AMC, the session CSV and JSON forms.
 //! - [`protocols`]: the named benchmark protocols (A, B, L) over a data directory.
+//! - [`storage`]: the SQLite database of the service (sqlx, `migrations/`).
+//! - [`service`]: the service's application layer: tokens, training jobs, live tracking, uploads,
+//!   evaluations.
+//! - [`http`]: the HTTP and WebSocket API (axum, utoipa), `posetrack serve`.
 //! - [`cli`]: the `posetrack` command line.
 
 pub mod cli;
 pub mod core;
 pub mod formats;
+pub mod http;
 pub mod protocols;
+pub mod service;
+pub mod storage;

@@ -1,8 +1,10 @@
 //! The `posetrack` command line: argument parsing (clap) and the subcommands. Each subcommand is a
-//! thin shell over [`crate::protocols`] and [`crate::core`]; nothing numeric happens here.
+//! thin shell over [`crate::protocols`], [`crate::core`] and [`crate::http`]; nothing numeric happens
+//! here.
 
 mod eval;
 mod import;
+mod serve;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -22,6 +24,13 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Turn a mocap file into a capture session with virtual sensors (or convert a session file).
     Import(import::ImportArgs),
+    /// Run the HTTP and WebSocket service on a SQLite database.
+    Serve(serve::ServeArgs),
+    /// Manage access tokens.
+    #[command(subcommand)]
+    Token(serve::TokenCommand),
+    /// Print the OpenAPI document (`posetrack openapi > openapi/openapi.json`).
+    Openapi,
 }
 
 /// Runs the command line with the process arguments.
@@ -30,6 +39,9 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Eval(a) => eval::run(a),
         Command::Import(a) => import::run(a),
+        Command::Serve(a) => serve::serve(a),
+        Command::Token(c) => serve::token(c),
+        Command::Openapi => serve::openapi(),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,98 @@
+//! `posetrack serve`, `posetrack token create` and `posetrack openapi`.
+
+use crate::http::{ServerConfig, default_static_dir};
+use crate::storage::{Role, Store};
+use clap::{Args, Subcommand};
+use std::path::PathBuf;
+
+/// Options of `posetrack serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// The SQLite database file (created if missing).
+    #[arg(long, env = "POSETRACK_DB", default_value = "posetrack.db")]
+    pub db: PathBuf,
+    /// Address to listen on.
+    #[arg(long, env = "POSETRACK_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: String,
+    /// Directory of the web pages served at `/` (default `./static`, else the source tree's).
+    #[arg(long, env = "POSETRACK_STATIC")]
+    pub static_dir: Option<PathBuf>,
+}
+
+/// `posetrack token ...`.
+#[derive(Debug, Subcommand)]
+pub enum TokenCommand {
+    /// Create a token and print it (only its hash is stored).
+    Create(TokenCreateArgs),
+}
+
+/// Options of `posetrack token create`.
+#[derive(Debug, Args)]
+pub struct TokenCreateArgs {
+    /// admin, analyst, operator or gateway.
+    #[arg(long)]
+    pub role: Role,
+    /// For gateway tokens: a subject it may stream for (repeatable).
+    #[arg(long = "subject")]
+    pub subjects: Vec<i64>,
+    /// A label to remember it by.
+    #[arg(long)]
+    pub label: Option<String>,
+    /// The SQLite database file.
+    #[arg(long, env = "POSETRACK_DB", default_value = "posetrack.db")]
+    pub db: PathBuf,
+}
+
+fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("POSETRACK_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=info,sqlx=warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Runs `posetrack serve`.
+pub fn serve(a: ServeArgs) -> Result<(), Box<dyn std::error::Error>> {
+    init_tracing();
+    let cfg = ServerConfig {
+        db: a.db,
+        bind: a.bind,
+        static_dir: a.static_dir.unwrap_or_else(default_static_dir),
+    };
+    runtime()?.block_on(crate::http::serve(cfg))?;
+    Ok(())
+}
+
+/// Runs `posetrack token ...`.
+pub fn token(c: TokenCommand) -> Result<(), Box<dyn std::error::Error>> {
+    match c {
+        TokenCommand::Create(a) => {
+            if a.role != Role::Gateway && !a.subjects.is_empty() {
+                return Err("--subject is only for gateway tokens".into());
+            }
+            let token = runtime()?.block_on(async {
+                let store = Store::open(&a.db).await?;
+                let t =
+                    crate::service::create_token(&store, a.role, &a.subjects, a.label.as_deref())
+                        .await;
+                store.close().await;
+                t
+            })?;
+            println!("{token}");
+            Ok(())
+        }
+    }
+}
+
+/// Runs `posetrack openapi`: the OpenAPI document on stdout.
+pub fn openapi() -> Result<(), Box<dyn std::error::Error>> {
+    print!("{}", crate::http::openapi_json());
+    Ok(())
+}

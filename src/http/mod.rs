@@ -1,0 +1,289 @@
+//! The HTTP and WebSocket layer (axum): routes under `/api/v1`, the OpenAPI document (utoipa),
+//! interactive docs at `/docs`, the static pages at `/`, and the server's start and graceful stop.
+
+pub mod auth;
+pub mod error;
+pub mod evaluations;
+pub mod models;
+pub mod positions;
+pub mod sessions;
+pub mod subjects;
+pub mod ws_gateway;
+pub mod ws_live;
+
+use crate::service::live::{LiveHub, Position};
+use crate::service::{AppState, jobs};
+use crate::storage::{Role, Store, StoreError};
+use axum::Json;
+use axum::extract::{DefaultBodyLimit, State};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use tower_http::services::ServeDir;
+use tower_http::trace::TraceLayer;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+use utoipa_swagger_ui::SwaggerUi;
+
+/// Largest request body (a batch of mocap files), bytes.
+pub const MAX_BODY_BYTES: usize = 512 << 20;
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "posetrack",
+        description = "Position and posture tracking from body-worn inertial sensors through learned translation manifolds. Every route but /healthz needs `Authorization: Bearer <token>`. Errors are `{\"error\": {\"code\", \"message\", \"details\"}}`, with `details.field` naming the field and `details.frame_index` the frame."
+    ),
+    modifiers(&BearerAuth),
+    tags(
+        (name = "subjects", description = "People tracked"),
+        (name = "sessions", description = "Capture sessions (calibration recordings)"),
+        (name = "models", description = "Training jobs and model versions"),
+        (name = "evaluations", description = "Models against double integration"),
+        (name = "positions", description = "Live and past positions"),
+        (name = "live", description = "WebSockets for gateways and operators"),
+        (name = "access", description = "Tokens"),
+        (name = "health", description = "Liveness"),
+    )
+)]
+struct ApiDoc;
+
+struct BearerAuth;
+
+impl Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// Health.
+#[derive(serde::Serialize, utoipa::ToSchema)]
+pub struct Health {
+    /// `ok`.
+    pub status: String,
+    /// SQLite journal mode (`wal`).
+    pub journal_mode: String,
+}
+
+#[utoipa::path(get, path = "/healthz", tag = "health",
+    responses((status = 200, body = Health), (status = 500, body = error::ErrorBody)))]
+async fn healthz(State(state): State<Arc<AppState>>) -> error::ApiResult<Json<Health>> {
+    let (mode, _) = state.store.pragmas().await?;
+    Ok(Json(Health {
+        status: "ok".into(),
+        journal_mode: mode,
+    }))
+}
+
+fn api() -> OpenApiRouter<Arc<AppState>> {
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(healthz))
+        .routes(routes!(subjects::create_token))
+        .routes(routes!(subjects::create_subject, subjects::list_subjects))
+        .routes(routes!(
+            subjects::get_subject,
+            subjects::update_subject,
+            subjects::delete_subject
+        ))
+        .routes(routes!(sessions::upload_session, sessions::list_sessions))
+        .routes(routes!(sessions::get_session, sessions::delete_session))
+        .routes(routes!(sessions::download_frames))
+        .routes(routes!(models::train, models::list_models))
+        .routes(routes!(models::get_model))
+        .routes(routes!(models::download_model))
+        .routes(routes!(models::activate))
+        .routes(routes!(models::get_job))
+        .routes(routes!(evaluations::create_evaluation))
+        .routes(routes!(evaluations::get_evaluation))
+        .routes(routes!(evaluations::list_evaluations))
+        .routes(routes!(positions::position))
+        .routes(routes!(positions::positions))
+        .routes(routes!(positions::track))
+        .routes(routes!(ws_gateway::gateway_ws))
+        .routes(routes!(ws_live::live_ws))
+}
+
+/// The OpenAPI document (what `/api/v1/openapi.json` serves and `openapi/openapi.json` holds).
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    api().into_openapi()
+}
+
+/// The OpenAPI document as committed: pretty JSON with a final newline.
+pub fn openapi_json() -> String {
+    let mut s = openapi()
+        .to_pretty_json()
+        .expect("the OpenAPI document serialises");
+    s.push('\n');
+    s
+}
+
+/// The whole application.
+pub fn router(state: Arc<AppState>, static_dir: PathBuf) -> axum::Router {
+    let (api_router, doc) = api().split_for_parts();
+    api_router
+        .with_state(state)
+        .merge(SwaggerUi::new("/docs").url("/api/v1/openapi.json", doc))
+        .fallback_service(ServeDir::new(static_dir).append_index_html_on_directories(true))
+        .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(TraceLayer::new_for_http())
+}
+
+/// How to run the server.
+#[derive(Clone, Debug)]
+pub struct ServerConfig {
+    pub db: PathBuf,
+    pub bind: String,
+    pub static_dir: PathBuf,
+}
+
+/// The default static directory: `./static` where it exists, else the source tree's.
+pub fn default_static_dir() -> PathBuf {
+    let here = PathBuf::from("static");
+    if here.is_dir() {
+        here
+    } else {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static")
+    }
+}
+
+/// A running server.
+pub struct Server {
+    /// The address it listens on.
+    pub addr: SocketAddr,
+    /// The admin token created on first start with an empty database (shown once).
+    pub admin_token: Option<String>,
+    pub state: Arc<AppState>,
+    stop: tokio::sync::watch::Sender<bool>,
+    task: tokio::task::JoinHandle<std::io::Result<()>>,
+    worker: tokio::task::JoinHandle<()>,
+    writer: tokio::task::JoinHandle<()>,
+}
+
+/// Why the server could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    #[error("{0}")]
+    Store(#[from] StoreError),
+    #[error("bind {addr}: {source}")]
+    Bind {
+        addr: String,
+        source: std::io::Error,
+    },
+}
+
+impl Server {
+    /// Opens the database (creating and migrating it), creates the first admin token if there is
+    /// none, queues unfinished jobs again, binds and starts serving.
+    pub async fn start(cfg: ServerConfig) -> Result<Server, StartError> {
+        let store = Store::open(&cfg.db).await?;
+        let admin_token = if store.token_count().await? == 0 {
+            Some(crate::service::create_token(&store, Role::Admin, &[], Some("first admin")).await?)
+        } else {
+            None
+        };
+        let latest: Vec<Position> = store
+            .latest_estimates()
+            .await?
+            .iter()
+            .map(|(r, v)| Position::from_row(r, *v))
+            .collect();
+        let (hub, writer) = LiveHub::start(store.clone(), latest);
+        let (jobs_q, rx) = jobs::Jobs::new();
+        let (stop, stop_rx) = tokio::sync::watch::channel(false);
+        let state = Arc::new(AppState::new(store.clone(), hub, jobs_q, stop_rx.clone()));
+        for j in store.unfinished_jobs().await? {
+            store
+                .update_job(j.id, "queued", 0.0, None, None, None)
+                .await?;
+            state.jobs.enqueue(j.id);
+            tracing::info!(job = j.id, "queued again after a restart");
+        }
+        let worker = tokio::spawn(jobs::run(state.clone(), rx, stop_rx.clone()));
+        let listener = tokio::net::TcpListener::bind(&cfg.bind)
+            .await
+            .map_err(|source| StartError::Bind {
+                addr: cfg.bind.clone(),
+                source,
+            })?;
+        let addr = listener.local_addr().map_err(|source| StartError::Bind {
+            addr: cfg.bind.clone(),
+            source,
+        })?;
+        let app = router(state.clone(), cfg.static_dir.clone());
+        let mut rx = stop_rx;
+        let task = tokio::spawn(async move {
+            axum::serve(listener, app)
+                .with_graceful_shutdown(async move {
+                    let _ = rx.wait_for(|s| *s).await;
+                })
+                .await
+        });
+        tracing::info!(%addr, db = %cfg.db.display(), "posetrack listening");
+        Ok(Server {
+            addr,
+            admin_token,
+            state,
+            stop,
+            task,
+            worker,
+            writer,
+        })
+    }
+
+    /// Stops gracefully: no new requests, sockets closed with 1001, the running training job
+    /// finished, every estimate written, the database closed.
+    pub async fn shutdown(self) {
+        let _ = self.stop.send(true);
+        let _ = self.task.await;
+        let _ = self.worker.await;
+        self.state.hub.flush().await;
+        let Server { state, writer, .. } = self;
+        let store = state.store.clone();
+        drop(state);
+        // The writer ends when the hub's last sender is gone; do not wait on open sockets.
+        let _ = tokio::time::timeout(std::time::Duration::from_secs(5), writer).await;
+        store.close().await;
+        tracing::info!("posetrack stopped");
+    }
+}
+
+/// Waits for Ctrl-C or SIGTERM.
+pub async fn stop_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+/// Runs `posetrack serve` until Ctrl-C or SIGTERM.
+pub async fn serve(cfg: ServerConfig) -> Result<(), StartError> {
+    let server = Server::start(cfg).await?;
+    if let Some(t) = &server.admin_token {
+        println!("Created the first admin token (shown only this once; keep it):\n{t}");
+    }
+    println!("posetrack listening on http://{}", server.addr);
+    stop_signal().await;
+    tracing::info!("stopping");
+    server.shutdown().await;
+    Ok(())
+}

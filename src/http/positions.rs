@@ -1,0 +1,141 @@
+//! Positions: the latest estimate of a subject or of all, and a subject's thinned history.
+
+use super::auth::Auth;
+use super::error::{ApiError, ApiResult, ErrorBody};
+use crate::core::metrics::downsample_indices;
+use crate::service::AppState;
+use crate::service::live::Position;
+use crate::storage::Role;
+use axum::Json;
+use axum::extract::{Path, Query, State};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+use utoipa::ToSchema;
+
+const READERS: &[Role] = &[Role::Operator, Role::Analyst];
+
+#[utoipa::path(get, path = "/api/v1/subjects/{id}/position", tag = "positions",
+    params(("id" = i64, Path, description = "Subject id")),
+    responses((status = 200, body = Position), (status = 404, body = ErrorBody, description = "No such subject, or no estimate yet"),
+              (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
+    security(("bearer" = [])))]
+pub async fn position(
+    State(state): State<Arc<AppState>>,
+    auth: Auth,
+    Path(id): Path<i64>,
+) -> ApiResult<Json<Position>> {
+    auth.require(READERS)?;
+    state.store.subject(id).await?;
+    state
+        .hub
+        .latest(id)
+        .map(Json)
+        .ok_or_else(|| ApiError::not_found(format!("subject {id} has no position yet")))
+}
+
+#[utoipa::path(get, path = "/api/v1/positions", tag = "positions",
+    responses((status = 200, body = Vec<Position>, description = "The latest position of every subject that has one"),
+              (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
+    security(("bearer" = [])))]
+pub async fn positions(
+    State(state): State<Arc<AppState>>,
+    auth: Auth,
+) -> ApiResult<Json<Vec<Position>>> {
+    auth.require(READERS)?;
+    Ok(Json(state.hub.latest_all(None)))
+}
+
+/// History filters.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+pub struct TrackQuery {
+    /// Earliest sample time, seconds (inclusive).
+    pub from: Option<f64>,
+    /// Latest sample time, seconds (inclusive).
+    pub to: Option<f64>,
+    /// At most this many points, evenly thinned with both ends kept (default 1000, up to 100,000).
+    pub max_points: Option<usize>,
+    /// Only this stream.
+    pub stream_id: Option<String>,
+}
+
+/// One point of a track.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct TrackPoint {
+    pub stream_id: String,
+    pub seq: i64,
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub heading: f64,
+    pub cluster: Option<i64>,
+    pub gap: bool,
+}
+
+/// A subject's history.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Track {
+    pub subject_id: i64,
+    /// Estimates in the range before thinning.
+    pub total: usize,
+    pub points: Vec<TrackPoint>,
+}
+
+#[utoipa::path(get, path = "/api/v1/subjects/{id}/track", tag = "positions",
+    params(("id" = i64, Path, description = "Subject id"), TrackQuery),
+    responses((status = 200, body = Track), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+              (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
+    security(("bearer" = [])))]
+pub async fn track(
+    State(state): State<Arc<AppState>>,
+    auth: Auth,
+    Path(id): Path<i64>,
+    Query(q): Query<TrackQuery>,
+) -> ApiResult<Json<Track>> {
+    auth.require(READERS)?;
+    state.store.subject(id).await?;
+    let max_points = q.max_points.unwrap_or(1000);
+    if !(1..=100_000).contains(&max_points) {
+        return Err(ApiError::invalid(
+            "max_points",
+            "max_points must be 1 to 100000",
+        ));
+    }
+    for (name, v) in [("from", q.from), ("to", q.to)] {
+        if v.is_some_and(|v| !v.is_finite()) {
+            return Err(ApiError::invalid(
+                name,
+                format!("{name} must be a finite number"),
+            ));
+        }
+    }
+    // Everything published so far is in the database before reading.
+    state.hub.flush().await;
+    let rows = state
+        .store
+        .track(id, q.stream_id.as_deref(), q.from, q.to)
+        .await?;
+    let idx = downsample_indices(rows.len(), max_points);
+    let points = idx
+        .iter()
+        .map(|&i| {
+            let r = &rows[i];
+            TrackPoint {
+                stream_id: r.stream_id.clone(),
+                seq: r.seq,
+                t: r.t,
+                x: r.x,
+                y: r.y,
+                z: r.z,
+                heading: r.heading,
+                cluster: r.cluster,
+                gap: r.gap,
+            }
+        })
+        .collect();
+    Ok(Json(Track {
+        subject_id: id,
+        total: rows.len(),
+        points,
+    }))
+}

@@ -1,0 +1,147 @@
+//! The analyst's work on stored data: loading sessions for training, the digest a model records,
+//! and evaluations against double integration (the engine's `evaluate_session`, the same call
+//! `posetrack eval` makes).
+
+use crate::core::eval::{TrialEvaluation, evaluate_session};
+use crate::core::metrics::{TrialMetrics, downsample_indices, summarize};
+use crate::core::model::TranslationModel;
+use crate::core::session::{CaptureSession, SegmentLengths};
+use crate::formats::json::session_from_json;
+use crate::http::error::ApiError;
+use crate::storage::{Store, sha256_hex};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+/// Loads sessions of a subject in the given order; the subject's segment lengths fill in where a
+/// session has none.
+pub async fn load_sessions(
+    store: &Store,
+    subject_id: i64,
+    ids: &[i64],
+) -> Result<Vec<CaptureSession>, ApiError> {
+    let subject = store.subject(subject_id).await?;
+    let lengths: Option<SegmentLengths> = match &subject.segment_lengths {
+        Some(v) => Some(
+            serde_json::from_value(v.clone())
+                .map_err(|e| ApiError::internal(format!("stored segment lengths: {e}")))?,
+        ),
+        None => None,
+    };
+    let mut out = Vec::with_capacity(ids.len());
+    for (i, &id) in ids.iter().enumerate() {
+        let body = store
+            .session_body(subject_id, id)
+            .await
+            .map_err(|e| ApiError::from(e).with("field", format!("session_ids[{i}]")))?;
+        let mut s = session_from_json(&body)
+            .map_err(|e| ApiError::internal(format!("stored session {id}: {e}")))?;
+        if s.segment_lengths.is_none() {
+            s.segment_lengths = lengths;
+        }
+        out.push(s);
+    }
+    Ok(out)
+}
+
+/// SHA-256 over the stored sessions' digests, in order: what a model was trained on.
+pub async fn sessions_digest(
+    store: &Store,
+    subject_id: i64,
+    ids: &[i64],
+) -> Result<String, ApiError> {
+    let mut all = String::new();
+    for &id in ids {
+        all.push_str(&store.session(subject_id, id).await?.digest);
+        all.push('\n');
+    }
+    Ok(sha256_hex(all.as_bytes()))
+}
+
+/// One session's evaluation as the API returns it.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct SessionEvaluation {
+    pub session_id: i64,
+    pub trial: String,
+    pub duration_s: f64,
+    pub distance_m: f64,
+    /// Every per-trial metric of BENCHMARK.md for the manifold tracker.
+    #[schema(value_type = Object)]
+    pub manifold: TrialMetrics,
+    /// The same for double integration of the root acceleration.
+    #[schema(value_type = Object)]
+    pub double_integration: TrialMetrics,
+    /// Intervals the tracker skipped as gaps.
+    pub gaps: usize,
+    /// Cumulative-error curves and trajectories, evenly thinned (first and last sample kept).
+    pub curves: Curves,
+}
+
+/// Downsampled curves of one session.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct Curves {
+    /// Indices of the kept samples in the session.
+    pub index: Vec<usize>,
+    pub t: Vec<f64>,
+    /// Cumulative translation error of the manifold, metres (paper, figures 6 and 8).
+    pub manifold_error_m: Vec<f64>,
+    pub double_integration_error_m: Vec<f64>,
+    /// Trajectories `[x, y, z]` (paper, figures 7 and 11).
+    pub truth: Vec<[f64; 3]>,
+    pub manifold: Vec<[f64; 3]>,
+    pub double_integration: Vec<[f64; 3]>,
+}
+
+/// A whole evaluation's result.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct EvaluationResult {
+    pub sessions: Vec<SessionEvaluation>,
+    /// Medians, maxima and win counts (as `posetrack eval` prints them).
+    #[schema(value_type = Object)]
+    pub summary: crate::core::metrics::ProtocolSummary,
+}
+
+fn curves(e: &TrialEvaluation, max_points: usize) -> Curves {
+    let idx = downsample_indices(e.times.len(), max_points);
+    let pick = |v: &[f64]| idx.iter().map(|&i| v[i]).collect::<Vec<_>>();
+    let pick3 = |v: &[[f64; 3]]| idx.iter().map(|&i| v[i]).collect::<Vec<_>>();
+    Curves {
+        t: pick(&e.times),
+        manifold_error_m: pick(&e.manifold_curve),
+        double_integration_error_m: pick(&e.baseline_curve),
+        truth: pick3(&e.truth),
+        manifold: pick3(&e.manifold),
+        double_integration: pick3(&e.double_integration),
+        index: idx,
+    }
+}
+
+/// Evaluates `model` on the sessions (blocking: call off the runtime). The error names the
+/// session by its position in `session_ids`.
+pub fn evaluate(
+    model: &TranslationModel,
+    sessions: &[(i64, CaptureSession)],
+    max_points: usize,
+) -> Result<EvaluationResult, ApiError> {
+    let mut out = Vec::with_capacity(sessions.len());
+    let mut pairs = Vec::with_capacity(sessions.len());
+    for (i, (id, s)) in sessions.iter().enumerate() {
+        let e = evaluate_session(model, s).map_err(|err| {
+            ApiError::invalid(format!("session_ids[{i}]"), format!("session {id}: {err}"))
+        })?;
+        pairs.push((e.manifold_metrics.clone(), e.baseline_metrics.clone()));
+        out.push(SessionEvaluation {
+            session_id: *id,
+            trial: e.trial.clone(),
+            duration_s: e.manifold_metrics.duration_s,
+            distance_m: e.manifold_metrics.distance_m,
+            manifold: e.manifold_metrics.clone(),
+            double_integration: e.baseline_metrics.clone(),
+            gaps: e.gaps,
+            curves: curves(&e, max_points),
+        });
+    }
+    Ok(EvaluationResult {
+        sessions: out,
+        summary: summarize(&pairs),
+    })
+}
