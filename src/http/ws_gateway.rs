@@ -10,6 +10,7 @@ use crate::service::live::{Position, StreamCore};
 use crate::service::{AppState, new_stream_id};
 use crate::storage::{Role, TokenInfo};
 use axum::extract::State;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
 use serde::Deserialize;
@@ -53,13 +54,20 @@ pub mod close {
 pub async fn gateway_ws(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
     auth.require(&[Role::Gateway])?;
     let info = auth.0.clone();
+    // The role is checked before the upgrade headers, so a wrong token is a 403 either way.
+    let ws = ws.map_err(upgrade_error)?;
     Ok(ws
         .max_message_size(MAX_MESSAGE_BYTES)
         .on_upgrade(move |socket| connection(state, info, socket)))
+}
+
+/// A request that is not a WebSocket upgrade, as an API error.
+pub fn upgrade_error(e: WebSocketUpgradeRejection) -> super::error::ApiError {
+    super::error::ApiError::new(e.status(), "not_websocket", e.body_text())
 }
 
 struct Closing(u16, String);

@@ -7,6 +7,7 @@ use super::error::{ApiError, ApiResult, ErrorBody};
 use crate::service::AppState;
 use crate::service::live::Position;
 use crate::storage::Role;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
 use axum::response::Response;
@@ -46,13 +47,14 @@ pub async fn live_ws(
     State(state): State<Arc<AppState>>,
     auth: Auth,
     Query(q): Query<LiveQuery>,
-    ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
     auth.require(&[Role::Operator, Role::Analyst])?;
     let filter = match &q.subjects {
         Some(s) => Some(parse_subjects(s).map_err(|m| ApiError::invalid("subjects", m))?),
         None => None,
     };
+    let ws = ws.map_err(super::ws_gateway::upgrade_error)?;
     Ok(ws.on_upgrade(move |socket| connection(state, filter, socket)))
 }
 

@@ -1,0 +1,177 @@
+//! A real server for the service tests: `posetrack::http::Server` on 127.0.0.1 port 0 with a
+//! fresh SQLite file per test, an HTTP client, and WebSocket helpers (tokio-tungstenite).
+#![allow(dead_code)]
+
+use futures_util::{SinkExt, StreamExt};
+use posetrack::http::{Server, ServerConfig};
+use serde_json::Value;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+
+pub type Ws = tokio_tungstenite::WebSocketStream<
+    tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
+>;
+
+static COUNTER: AtomicU32 = AtomicU32::new(0);
+
+/// A fresh directory under the target directory for one test's database.
+pub fn fresh_dir(name: &str) -> PathBuf {
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!(
+        "service-{name}-{}-{n}",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+pub struct TestServer {
+    pub server: Option<Server>,
+    pub base: String,
+    pub ws_base: String,
+    pub admin: String,
+    pub http: reqwest::Client,
+    pub db: PathBuf,
+}
+
+impl TestServer {
+    /// Starts a server on a fresh database.
+    pub async fn start(name: &str) -> TestServer {
+        let db = fresh_dir(name).join("posetrack.db");
+        let mut s = TestServer::start_on(db).await;
+        assert!(!s.admin.is_empty(), "a fresh database prints an admin token");
+        s.admin = s.admin.clone();
+        s
+    }
+
+    /// Starts a server on an existing (or new) database file; `admin` is empty unless the
+    /// database was new.
+    pub async fn start_on(db: PathBuf) -> TestServer {
+        let server = Server::start(ServerConfig {
+            db: db.clone(),
+            bind: "127.0.0.1:0".into(),
+            static_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),
+        })
+        .await
+        .expect("server starts");
+        let addr = server.addr;
+        TestServer {
+            admin: server.admin_token.clone().unwrap_or_default(),
+            server: Some(server),
+            base: format!("http://{addr}"),
+            ws_base: format!("ws://{addr}"),
+            http: reqwest::Client::new(),
+            db,
+        }
+    }
+
+    pub async fn stop(&mut self) {
+        if let Some(s) = self.server.take() {
+            s.shutdown().await;
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    /// A request with a bearer token.
+    pub fn req(&self, method: reqwest::Method, path: &str, token: &str) -> reqwest::RequestBuilder {
+        self.http
+            .request(method, self.url(path))
+            .bearer_auth(token)
+    }
+
+    /// Sends and returns (status, JSON body).
+    pub async fn call(&self, rb: reqwest::RequestBuilder) -> (u16, Value) {
+        let r = rb.send().await.expect("request sent");
+        let status = r.status().as_u16();
+        let text = r.text().await.unwrap();
+        let v = if text.is_empty() {
+            Value::Null
+        } else {
+            serde_json::from_str(&text).unwrap_or(Value::String(text))
+        };
+        (status, v)
+    }
+
+    pub async fn get(&self, path: &str, token: &str) -> (u16, Value) {
+        self.call(self.req(reqwest::Method::GET, path, token)).await
+    }
+
+    pub async fn post(&self, path: &str, token: &str, body: &Value) -> (u16, Value) {
+        self.call(self.req(reqwest::Method::POST, path, token).json(body))
+            .await
+    }
+
+    /// A new token of a role (bound to `subjects` for gateways).
+    pub async fn token(&self, role: &str, subjects: &[i64]) -> String {
+        let (st, v) = self
+            .post(
+                "/api/v1/tokens",
+                &self.admin,
+                &serde_json::json!({"role": role, "subjects": subjects}),
+            )
+            .await;
+        assert_eq!(st, 201, "{v}");
+        v["token"].as_str().unwrap().to_string()
+    }
+
+    /// Opens a WebSocket with the token in the Authorization header.
+    pub async fn ws(&self, path: &str, token: &str) -> Ws {
+        let mut req = format!("{}{path}", self.ws_base).into_client_request().unwrap();
+        req.headers_mut().insert(
+            "Authorization",
+            format!("Bearer {token}").parse().unwrap(),
+        );
+        let (ws, _) = tokio_tungstenite::connect_async(req).await.expect("ws connects");
+        ws
+    }
+
+    /// Opens a WebSocket with the token as a query parameter (as a browser does).
+    pub async fn ws_query(&self, path: &str, token: &str) -> Ws {
+        let sep = if path.contains('?') { '&' } else { '?' };
+        let url = format!("{}{path}{sep}token={token}", self.ws_base);
+        let (ws, _) = tokio_tungstenite::connect_async(url).await.expect("ws connects");
+        ws
+    }
+}
+
+pub async fn send(ws: &mut Ws, v: &Value) {
+    ws.send(Message::Text(v.to_string().into())).await.unwrap();
+}
+
+/// The next JSON text message (panics after 60 s or on close).
+pub async fn recv(ws: &mut Ws) -> Value {
+    loop {
+        let m = tokio::time::timeout(Duration::from_secs(60), ws.next())
+            .await
+            .expect("a message within 60 s")
+            .expect("socket open")
+            .expect("no socket error");
+        match m {
+            Message::Text(t) => return serde_json::from_str(t.as_str()).unwrap(),
+            Message::Close(c) => panic!("socket closed: {c:?}"),
+            _ => continue,
+        }
+    }
+}
+
+/// Waits for the close frame and returns its code and reason.
+pub async fn close_code(ws: &mut Ws) -> (u16, String) {
+    loop {
+        let m = tokio::time::timeout(Duration::from_secs(30), ws.next())
+            .await
+            .expect("a close within 30 s");
+        match m {
+            Some(Ok(Message::Close(Some(f)))) => return (u16::from(f.code), f.reason.to_string()),
+            Some(Ok(Message::Close(None))) | None => return (1005, String::new()),
+            Some(Ok(_)) => continue,
+            Some(Err(e)) => panic!("socket error before close: {e}"),
+        }
+    }
+}
