@@ -243,15 +243,16 @@ fn json_round_trips_awkward_numbers_bit_for_bit() {
 }
 
 /// serde_json's default float parser reads about one decimal in five one unit off in the last
-/// place; the session reader must not.
+/// place (`0.9008966719419211`); the session reader must not. The crate enables serde_json's
+/// `float_roundtrip` feature, which the service's WebSocket messages rely on: checked here too.
 #[test]
 fn json_round_trips_decimals_that_serde_json_alone_reads_inexactly() {
     let x = 0.9008966719419211_f64;
     let plain: f64 = serde_json::from_str(&serde_json::to_string(&x).unwrap()).unwrap();
-    assert_ne!(
+    assert_eq!(
         plain.to_bits(),
         x.to_bits(),
-        "serde_json became exact; the note in json.rs is stale"
+        "serde_json must be built with float_roundtrip (Cargo.toml)"
     );
 
     let mut s = euler_session();

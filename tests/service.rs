@@ -17,19 +17,31 @@ use std::time::Duration;
 const S16: &str = "cmu/subject16_snu_retargeted_30fps";
 
 /// Uploads BVH files in one multipart request with virtual-sensor options.
-async fn upload_bvh(s: &TestServer, token: &str, subject: i64, files: &[std::path::PathBuf]) -> Vec<i64> {
+async fn upload_bvh(
+    s: &TestServer,
+    token: &str,
+    subject: i64,
+    files: &[std::path::PathBuf],
+) -> Vec<i64> {
     let mut form = reqwest::multipart::Form::new()
         .text("noise", "mems")
         .text("seed", "0");
     for f in files {
         let bytes = std::fs::read(f).unwrap();
         let name = f.file_name().unwrap().to_string_lossy().into_owned();
-        form = form.part("file", reqwest::multipart::Part::bytes(bytes).file_name(name));
+        form = form.part(
+            "file",
+            reqwest::multipart::Part::bytes(bytes).file_name(name),
+        );
     }
     let (st, v) = s
         .call(
-            s.req(reqwest::Method::POST, &format!("/api/v1/subjects/{subject}/sessions"), token)
-                .multipart(form),
+            s.req(
+                reqwest::Method::POST,
+                &format!("/api/v1/subjects/{subject}/sessions"),
+                token,
+            )
+            .multipart(form),
         )
         .await;
     assert_eq!(st, 201, "{v}");
@@ -45,7 +57,10 @@ async fn wait_for_job(s: &TestServer, token: &str, job: i64) -> Value {
         assert_eq!(st, 200, "{j}");
         let p = j["progress"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&p), "progress {p}");
-        assert!(p + 1e-12 >= last_progress, "progress went back: {last_progress} -> {p}");
+        assert!(
+            p + 1e-12 >= last_progress,
+            "progress went back: {last_progress} -> {p}"
+        );
         last_progress = p;
         match j["status"].as_str().unwrap() {
             "done" | "failed" => return j,
@@ -69,9 +84,17 @@ fn assert_estimate(got: &Value, want: &Estimate, seq: usize) {
     assert_eq!(got["seq"].as_u64().unwrap() as usize, seq, "{got}");
     assert_eq!(got["t"].as_f64().unwrap(), want.t, "seq {seq}");
     for (k, axis) in ["x", "y", "z"].iter().enumerate() {
-        assert_eq!(got[axis].as_f64().unwrap(), want.position[k], "seq {seq} {axis}: {got}");
+        assert_eq!(
+            got[axis].as_f64().unwrap(),
+            want.position[k],
+            "seq {seq} {axis}: {got}"
+        );
     }
-    assert_eq!(got["heading"].as_f64().unwrap(), want.heading, "seq {seq} heading");
+    assert_eq!(
+        got["heading"].as_f64().unwrap(),
+        want.heading,
+        "seq {seq} heading"
+    );
     assert_eq!(
         got["cluster"].as_u64().map(|c| c as u32),
         want.cluster,
@@ -107,22 +130,35 @@ async fn protocol_a_through_the_service_matches_the_engine() {
 
     // An analyst creates a subject and uploads protocol A's S16 trials as BVH with mems sensors.
     let (st, subject) = s
-        .post("/api/v1/subjects", &analyst, &json!({"name": "S16", "metadata": {"source": "CMU"}}))
+        .post(
+            "/api/v1/subjects",
+            &analyst,
+            &json!({"name": "S16", "metadata": {"source": "CMU"}}),
+        )
         .await;
     assert_eq!(st, 201, "{subject}");
     let sid = subject["id"].as_i64().unwrap();
     let split = &Protocol::A.splits(&data_dir())[0];
     let train_ids = upload_bvh(&s, &analyst, sid, &split.train).await;
     let test_ids = upload_bvh(&s, &analyst, sid, &split.test).await;
-    let (_, listed) = s.get(&format!("/api/v1/subjects/{sid}/sessions"), &analyst).await;
+    let (_, listed) = s
+        .get(&format!("/api/v1/subjects/{sid}/sessions"), &analyst)
+        .await;
     assert_eq!(listed.as_array().unwrap().len(), 23);
 
     // The stored session is exactly what the engine makes of the file.
     let opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
-    let engine_test: Vec<CaptureSession> =
-        split.test.iter().map(|p| load_session(p, &opts).unwrap()).collect();
+    let engine_test: Vec<CaptureSession> = split
+        .test
+        .iter()
+        .map(|p| load_session(p, &opts).unwrap())
+        .collect();
     let r = s
-        .req(reqwest::Method::GET, &format!("/api/v1/subjects/{sid}/sessions/{}/frames", test_ids[0]), &analyst)
+        .req(
+            reqwest::Method::GET,
+            &format!("/api/v1/subjects/{sid}/sessions/{}/frames", test_ids[0]),
+            &analyst,
+        )
         .send()
         .await
         .unwrap();
@@ -132,7 +168,14 @@ async fn protocol_a_through_the_service_matches_the_engine() {
         posetrack::formats::json::session_to_json(&engine_test[0])
     );
     let r = s
-        .req(reqwest::Method::GET, &format!("/api/v1/subjects/{sid}/sessions/{}/frames?format=csv", test_ids[0]), &analyst)
+        .req(
+            reqwest::Method::GET,
+            &format!(
+                "/api/v1/subjects/{sid}/sessions/{}/frames?format=csv",
+                test_ids[0]
+            ),
+            &analyst,
+        )
         .send()
         .await
         .unwrap();
@@ -141,9 +184,15 @@ async fn protocol_a_through_the_service_matches_the_engine() {
         posetrack::formats::csv::session_to_csv(&engine_test[0]).unwrap()
     );
     let (_, summary) = s
-        .get(&format!("/api/v1/subjects/{sid}/sessions/{}", test_ids[0]), &analyst)
+        .get(
+            &format!("/api/v1/subjects/{sid}/sessions/{}", test_ids[0]),
+            &analyst,
+        )
         .await;
-    assert_eq!(summary["frames"].as_u64().unwrap() as usize, engine_test[0].frames.len());
+    assert_eq!(
+        summary["frames"].as_u64().unwrap() as usize,
+        engine_test[0].frames.len()
+    );
     assert_eq!(summary["has_ground_truth"], json!(true));
     close(
         summary["distance_m"].as_f64().unwrap(),
@@ -153,13 +202,19 @@ async fn protocol_a_through_the_service_matches_the_engine() {
 
     // Train (the engine's defaults, seed 0), poll the job.
     let (st, job) = s
-        .post(&format!("/api/v1/subjects/{sid}/models"), &analyst, &json!({"session_ids": train_ids, "seed": 0}))
+        .post(
+            &format!("/api/v1/subjects/{sid}/models"),
+            &analyst,
+            &json!({"session_ids": train_ids, "seed": 0}),
+        )
         .await;
     assert_eq!(st, 202, "{job}");
     let job = wait_for_job(&s, &analyst, job["id"].as_i64().unwrap()).await;
     assert_eq!(job["status"], json!("done"), "{job}");
     assert_eq!(job["model_version"], json!(1));
-    let (st, model) = s.get(&format!("/api/v1/subjects/{sid}/models/1"), &operator).await;
+    let (st, model) = s
+        .get(&format!("/api/v1/subjects/{sid}/models/1"), &operator)
+        .await;
     assert_eq!(st, 200, "{model}");
     assert_eq!(model["active"], json!(true));
     assert_eq!(model["session_ids"], json!(train_ids));
@@ -168,7 +223,11 @@ async fn protocol_a_through_the_service_matches_the_engine() {
 
     // A session a model was trained on cannot be deleted.
     let (st, err) = s
-        .call(s.req(reqwest::Method::DELETE, &format!("/api/v1/subjects/{sid}/sessions/{}", train_ids[0]), &analyst))
+        .call(s.req(
+            reqwest::Method::DELETE,
+            &format!("/api/v1/subjects/{sid}/sessions/{}", train_ids[0]),
+            &analyst,
+        ))
         .await;
     assert_eq!(st, 409, "{err}");
     assert_eq!(err["error"]["code"], json!("conflict"));
@@ -187,17 +246,43 @@ async fn protocol_a_through_the_service_matches_the_engine() {
         .args(["--noise", "mems", "--seed", "0", "--json"])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let cli: Value = serde_json::from_slice(&out.stdout).unwrap();
-    let (_, stored) = s.get(&format!("/api/v1/evaluations/{}", ev["id"]), &analyst).await;
+    let (_, stored) = s
+        .get(&format!("/api/v1/evaluations/{}", ev["id"]), &analyst)
+        .await;
     let sessions = stored["result"]["sessions"].as_array().unwrap();
     assert_eq!(sessions.len(), 12);
-    for ((got, want), session) in sessions.iter().zip(cli["trials"].as_array().unwrap()).zip(&engine_test) {
+    for ((got, want), session) in sessions
+        .iter()
+        .zip(cli["trials"].as_array().unwrap())
+        .zip(&engine_test)
+    {
         assert_eq!(got["trial"], want["trial"]);
-        close(got["duration_s"].as_f64().unwrap(), want["duration_s"].as_f64().unwrap(), "duration");
-        close(got["distance_m"].as_f64().unwrap(), want["distance_m"].as_f64().unwrap(), "distance");
+        close(
+            got["duration_s"].as_f64().unwrap(),
+            want["duration_s"].as_f64().unwrap(),
+            "duration",
+        );
+        close(
+            got["distance_m"].as_f64().unwrap(),
+            want["distance_m"].as_f64().unwrap(),
+            "distance",
+        );
         for method in ["manifold", "double_integration"] {
-            for m in ["cumulative_error_m", "final_error_m", "pde_percent", "ate_m", "rte_1s_m", "rte_10s_m", "loop_closure_m"] {
+            for m in [
+                "cumulative_error_m",
+                "final_error_m",
+                "pde_percent",
+                "ate_m",
+                "rte_1s_m",
+                "rte_10s_m",
+                "loop_closure_m",
+            ] {
                 close(
                     got[method][m].as_f64().unwrap(),
                     want[method][m].as_f64().unwrap(),
@@ -207,26 +292,56 @@ async fn protocol_a_through_the_service_matches_the_engine() {
         }
         let curves = &got["curves"];
         let kept = 50.min(session.frames.len());
-        for c in ["index", "t", "manifold_error_m", "double_integration_error_m", "manifold", "double_integration"] {
+        for c in [
+            "index",
+            "t",
+            "manifold_error_m",
+            "double_integration_error_m",
+            "manifold",
+            "double_integration",
+        ] {
             assert_eq!(curves[c].as_array().unwrap().len(), kept, "{c}");
         }
-        assert_eq!(curves["index"][kept - 1].as_u64().unwrap() as usize, session.frames.len() - 1);
-        assert_eq!(curves["truth"].as_array().unwrap().len(), curves["t"].as_array().unwrap().len());
+        assert_eq!(
+            curves["index"][kept - 1].as_u64().unwrap() as usize,
+            session.frames.len() - 1
+        );
+        assert_eq!(
+            curves["truth"].as_array().unwrap().len(),
+            curves["t"].as_array().unwrap().len()
+        );
     }
-    for key in ["manifold_wins_final_error", "manifold_wins_cumulative_error", "trials"] {
-        assert_eq!(stored["result"]["summary"][key], cli["summary"][key], "{key}");
+    for key in [
+        "manifold_wins_final_error",
+        "manifold_wins_cumulative_error",
+        "trials",
+    ] {
+        assert_eq!(
+            stored["result"]["summary"][key], cli["summary"][key],
+            "{key}"
+        );
     }
     close(
-        stored["result"]["summary"]["manifold"]["median_pde_percent"].as_f64().unwrap(),
-        cli["summary"]["manifold"]["median_pde_percent"].as_f64().unwrap(),
+        stored["result"]["summary"]["manifold"]["median_pde_percent"]
+            .as_f64()
+            .unwrap(),
+        cli["summary"]["manifold"]["median_pde_percent"]
+            .as_f64()
+            .unwrap(),
         "median PDE",
     );
-    let (_, list) = s.get(&format!("/api/v1/subjects/{sid}/evaluations"), &analyst).await;
+    let (_, list) = s
+        .get(&format!("/api/v1/subjects/{sid}/evaluations"), &analyst)
+        .await;
     assert_eq!(list.as_array().unwrap().len(), 1);
 
     // The engine's tracker with the stored model, from the trial's true start.
     let r = s
-        .req(reqwest::Method::GET, &format!("/api/v1/subjects/{sid}/models/1/download"), &operator)
+        .req(
+            reqwest::Method::GET,
+            &format!("/api/v1/subjects/{sid}/models/1/download"),
+            &operator,
+        )
         .send()
         .await
         .unwrap();
@@ -248,14 +363,20 @@ async fn protocol_a_through_the_service_matches_the_engine() {
         .iter()
         .map(|f| {
             engine
-                .step(&Sample { t: f.t, orientations: &f.orientations, heading: f.heading })
+                .step(&Sample {
+                    t: f.t,
+                    orientations: &f.orientations,
+                    heading: f.heading,
+                })
                 .unwrap()
         })
         .collect();
     let n = want.len();
 
     // An operator watches this subject live.
-    let mut live = s.ws_query(&format!("/api/v1/ws/live?subjects={sid}"), &operator).await;
+    let mut live = s
+        .ws_query(&format!("/api/v1/ws/live?subjects={sid}"), &operator)
+        .await;
     let snap = recv(&mut live).await;
     assert_eq!(snap["type"], json!("snapshot"));
     assert_eq!(snap["positions"], json!([]));
@@ -312,7 +433,9 @@ async fn protocol_a_through_the_service_matches_the_engine() {
     }
 
     // Latest position and the thinned track.
-    let (st, pos) = s.get(&format!("/api/v1/subjects/{sid}/position"), &operator).await;
+    let (st, pos) = s
+        .get(&format!("/api/v1/subjects/{sid}/position"), &operator)
+        .await;
     assert_eq!(st, 200, "{pos}");
     assert_estimate(&pos, &want[n - 1], n - 1);
     assert_eq!(pos["model_version"], json!(1));
@@ -320,7 +443,10 @@ async fn protocol_a_through_the_service_matches_the_engine() {
     let (_, all) = s.get("/api/v1/positions", &operator).await;
     assert_eq!(all.as_array().unwrap().len(), 1);
     let (st, track) = s
-        .get(&format!("/api/v1/subjects/{sid}/track?max_points=10"), &operator)
+        .get(
+            &format!("/api/v1/subjects/{sid}/track?max_points=10"),
+            &operator,
+        )
         .await;
     assert_eq!(st, 200, "{track}");
     assert_eq!(track["total"].as_u64().unwrap() as usize, n);
@@ -332,7 +458,10 @@ async fn protocol_a_through_the_service_matches_the_engine() {
     }
     let (t_from, t_to) = (want[10].t, want[30].t);
     let (_, part) = s
-        .get(&format!("/api/v1/subjects/{sid}/track?from={t_from}&to={t_to}&max_points=1000"), &operator)
+        .get(
+            &format!("/api/v1/subjects/{sid}/track?from={t_from}&to={t_to}&max_points=1000"),
+            &operator,
+        )
         .await;
     assert_eq!(part["total"].as_u64().unwrap(), 21, "{part}");
 
@@ -348,27 +477,54 @@ async fn protocol_a_through_the_service_matches_the_engine() {
 
     // A second model version; activation chooses what live tracking uses.
     let (st, job2) = s
-        .post(&format!("/api/v1/subjects/{sid}/models"), &analyst, &json!({"session_ids": train_ids[..6], "clusters": 5}))
+        .post(
+            &format!("/api/v1/subjects/{sid}/models"),
+            &analyst,
+            &json!({"session_ids": train_ids[..6], "clusters": 5}),
+        )
         .await;
     assert_eq!(st, 202, "{job2}");
     let job2 = wait_for_job(&s, &analyst, job2["id"].as_i64().unwrap()).await;
     assert_eq!(job2["model_version"], json!(2), "{job2}");
-    let (_, models) = s.get(&format!("/api/v1/subjects/{sid}/models"), &operator).await;
-    let active: Vec<bool> = models.as_array().unwrap().iter().map(|m| m["active"].as_bool().unwrap()).collect();
+    let (_, models) = s
+        .get(&format!("/api/v1/subjects/{sid}/models"), &operator)
+        .await;
+    let active: Vec<bool> = models
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["active"].as_bool().unwrap())
+        .collect();
     assert_eq!(active, vec![false, true], "the newest is active by default");
-    let (st, _) = s.post(&format!("/api/v1/subjects/{sid}/models/1/activate"), &analyst, &json!({})).await;
+    let (st, _) = s
+        .post(
+            &format!("/api/v1/subjects/{sid}/models/1/activate"),
+            &analyst,
+            &json!({}),
+        )
+        .await;
     assert_eq!(st, 200);
     let mut gw = s.ws_query("/api/v1/ws/gateway", &gateway).await;
     send(&mut gw, &json!({"type": "open", "subject_id": sid})).await;
     assert_eq!(recv(&mut gw).await["model_version"], json!(1));
 
     // Deleting the subject needs force while it has models.
-    let (st, _) = s.call(s.req(reqwest::Method::DELETE, &format!("/api/v1/subjects/{sid}"), &analyst)).await;
+    let (st, _) = s
+        .call(s.req(
+            reqwest::Method::DELETE,
+            &format!("/api/v1/subjects/{sid}"),
+            &analyst,
+        ))
+        .await;
     assert_eq!(st, 409);
     drop(gw);
     drop(live);
     let (st, _) = s
-        .call(s.req(reqwest::Method::DELETE, &format!("/api/v1/subjects/{sid}?force=true"), &analyst))
+        .call(s.req(
+            reqwest::Method::DELETE,
+            &format!("/api/v1/subjects/{sid}?force=true"),
+            &analyst,
+        ))
         .await;
     assert_eq!(st, 204);
     let (st, _) = s.get(&format!("/api/v1/subjects/{sid}"), &analyst).await;
@@ -383,6 +539,9 @@ async fn tokens_and_roles_gate_every_route() {
     let mut s = TestServer::start("auth").await;
     let r = s.http.get(s.url("/healthz")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 200);
+    let health: Value = r.json().await.unwrap();
+    assert_eq!(health["journal_mode"], json!("wal"), "{health}");
+    assert_eq!(health["foreign_keys"], json!(true), "{health}");
     let r = s.http.get(s.url("/api/v1/subjects")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 401);
     let body: Value = r.json().await.unwrap();
@@ -390,33 +549,55 @@ async fn tokens_and_roles_gate_every_route() {
     let (st, _) = s.get("/api/v1/subjects", "pt_not_a_token").await;
     assert_eq!(st, 401);
     // The token query parameter is for WebSockets only.
-    let r = s.http.get(s.url(&format!("/api/v1/subjects?token={}", s.admin))).send().await.unwrap();
+    let r = s
+        .http
+        .get(s.url(&format!("/api/v1/subjects?token={}", s.admin)))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 401);
 
     let operator = s.token("operator", &[]).await;
-    let (st, _) = s.post("/api/v1/subjects", &s.admin, &json!({"name": "A"})).await;
+    let (st, _) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "A"}))
+        .await;
     assert_eq!(st, 201);
-    let (st, e) = s.post("/api/v1/subjects", &operator, &json!({"name": "B"})).await;
+    let (st, e) = s
+        .post("/api/v1/subjects", &operator, &json!({"name": "B"}))
+        .await;
     assert_eq!(st, 403, "{e}");
     assert_eq!(e["error"]["code"], json!("forbidden"));
     let (st, _) = s.get("/api/v1/subjects", &operator).await;
     assert_eq!(st, 200);
     let gateway = s.token("gateway", &[1]).await;
-    for path in ["/api/v1/subjects", "/api/v1/positions", "/api/v1/subjects/1/position"] {
+    for path in [
+        "/api/v1/subjects",
+        "/api/v1/positions",
+        "/api/v1/subjects/1/position",
+    ] {
         let (st, _) = s.get(path, &gateway).await;
         assert_eq!(st, 403, "{path}");
     }
-    let (st, _) = s.post("/api/v1/tokens", &operator, &json!({"role": "admin"})).await;
+    let (st, _) = s
+        .post("/api/v1/tokens", &operator, &json!({"role": "admin"}))
+        .await;
     assert_eq!(st, 403);
     // A gateway token may not watch, an operator may not stream.
-    let r = s.http.get(s.url(&format!("/api/v1/ws/live?token={gateway}"))).send().await.unwrap();
+    let r = s
+        .http
+        .get(s.url(&format!("/api/v1/ws/live?token={gateway}")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 403);
     let r = s.http.get(s.url("/api/v1/ws/live")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 401);
     let mut live = s.ws_query("/api/v1/ws/live", &operator).await;
     assert_eq!(recv(&mut live).await["type"], json!("snapshot"));
     // The gateway may not stream for a subject it is not bound to.
-    let (st, _) = s.post("/api/v1/subjects", &s.admin, &json!({"name": "C"})).await;
+    let (st, _) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "C"}))
+        .await;
     assert_eq!(st, 201);
     let mut gw = s.ws("/api/v1/ws/gateway", &gateway).await;
     send(&mut gw, &json!({"type": "open", "subject_id": 2})).await;
@@ -427,7 +608,11 @@ async fn tokens_and_roles_gate_every_route() {
     assert_eq!(close_code(&mut gw).await.0, 4409);
     // Anything but open/resume first is a protocol violation.
     let mut gw = s.ws("/api/v1/ws/gateway", &gateway).await;
-    send(&mut gw, &json!({"type": "sample", "t": 0.0, "orientations": []})).await;
+    send(
+        &mut gw,
+        &json!({"type": "sample", "t": 0.0, "orientations": []}),
+    )
+    .await;
     assert_eq!(close_code(&mut gw).await.0, 4400);
     s.stop().await;
 }
@@ -436,7 +621,9 @@ async fn tokens_and_roles_gate_every_route() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_uploads_name_the_field_and_frame_and_store_nothing() {
     let mut s = TestServer::start("upload").await;
-    let (_, subj) = s.post("/api/v1/subjects", &s.admin, &json!({"name": "S"})).await;
+    let (_, subj) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
+        .await;
     let sid = subj["id"].as_i64().unwrap();
     let path = format!("/api/v1/subjects/{sid}/sessions");
     let opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
@@ -447,7 +634,11 @@ async fn bad_uploads_name_the_field_and_frame_and_store_nothing() {
     bad.frames[5].t = bad.frames[4].t;
     let text = posetrack::formats::json::session_to_json(&bad);
     let (st, e) = s
-        .call(s.req(reqwest::Method::POST, &path, &s.admin).header("Content-Type", "application/json").body(text))
+        .call(
+            s.req(reqwest::Method::POST, &path, &s.admin)
+                .header("Content-Type", "application/json")
+                .body(text),
+        )
         .await;
     assert_eq!(st, 400, "{e}");
     assert_eq!(e["error"]["code"], json!("invalid"));
@@ -466,23 +657,53 @@ async fn bad_uploads_name_the_field_and_frame_and_store_nothing() {
     changed[row] = cells.join(",");
     csv = changed.join("\n") + "\n";
     let (st, e) = s
-        .call(s.req(reqwest::Method::POST, &path, &s.admin).header("Content-Type", "text/csv").body(csv))
+        .call(
+            s.req(reqwest::Method::POST, &path, &s.admin)
+                .header("Content-Type", "text/csv")
+                .body(csv),
+        )
         .await;
     assert_eq!(st, 400, "{e}");
     assert_eq!(e["error"]["details"]["frame_index"], json!(2), "{e}");
 
     // A multipart batch with one broken BVH stores nothing.
     let form = reqwest::multipart::Form::new()
-        .part("file", reqwest::multipart::Part::bytes(std::fs::read(data_file(&format!("{S16}/16_12.bvh"))).unwrap()).file_name("16_12.bvh"))
-        .part("file", reqwest::multipart::Part::bytes(b"HIERARCHY\nROOT Hips\n{\n".to_vec()).file_name("broken.bvh"));
-    let (st, e) = s.call(s.req(reqwest::Method::POST, &path, &s.admin).multipart(form)).await;
+        .part(
+            "file",
+            reqwest::multipart::Part::bytes(
+                std::fs::read(data_file(&format!("{S16}/16_12.bvh"))).unwrap(),
+            )
+            .file_name("16_12.bvh"),
+        )
+        .part(
+            "file",
+            reqwest::multipart::Part::bytes(b"HIERARCHY\nROOT Hips\n{\n".to_vec())
+                .file_name("broken.bvh"),
+        );
+    let (st, e) = s
+        .call(
+            s.req(reqwest::Method::POST, &path, &s.admin)
+                .multipart(form),
+        )
+        .await;
     assert_eq!(st, 400, "{e}");
     assert_eq!(e["error"]["details"]["file"], json!("broken.bvh"), "{e}");
     // An unknown device segment names the devices field.
     let form = reqwest::multipart::Form::new()
         .text("devices", "pelvis,nose")
-        .part("file", reqwest::multipart::Part::bytes(std::fs::read(data_file(&format!("{S16}/16_12.bvh"))).unwrap()).file_name("16_12.bvh"));
-    let (st, e) = s.call(s.req(reqwest::Method::POST, &path, &s.admin).multipart(form)).await;
+        .part(
+            "file",
+            reqwest::multipart::Part::bytes(
+                std::fs::read(data_file(&format!("{S16}/16_12.bvh"))).unwrap(),
+            )
+            .file_name("16_12.bvh"),
+        );
+    let (st, e) = s
+        .call(
+            s.req(reqwest::Method::POST, &path, &s.admin)
+                .multipart(form),
+        )
+        .await;
     assert_eq!(st, 400, "{e}");
     assert_eq!(e["error"]["details"]["field"], json!("devices"), "{e}");
     let (_, list) = s.get(&path, &s.admin).await;
@@ -492,33 +713,89 @@ async fn bad_uploads_name_the_field_and_frame_and_store_nothing() {
     let dir = data_dir().join("cmu/subject16_original");
     let form = reqwest::multipart::Form::new()
         .text("noise", "ideal")
-        .part("asf", reqwest::multipart::Part::bytes(std::fs::read(dir.join("16.asf")).unwrap()).file_name("16.asf"))
-        .part("amc", reqwest::multipart::Part::bytes(std::fs::read(dir.join("16_15.amc")).unwrap()).file_name("16_15.amc"));
-    let (st, v) = s.call(s.req(reqwest::Method::POST, &path, &s.admin).multipart(form)).await;
+        .part(
+            "asf",
+            reqwest::multipart::Part::bytes(std::fs::read(dir.join("16.asf")).unwrap())
+                .file_name("16.asf"),
+        )
+        .part(
+            "amc",
+            reqwest::multipart::Part::bytes(std::fs::read(dir.join("16_15.amc")).unwrap())
+                .file_name("16_15.amc"),
+        );
+    let (st, v) = s
+        .call(
+            s.req(reqwest::Method::POST, &path, &s.admin)
+                .multipart(form),
+        )
+        .await;
     assert_eq!(st, 201, "{v}");
     let id = v["sessions"][0]["id"].as_i64().unwrap();
     assert_eq!(v["sessions"][0]["source"], json!("asf_amc"));
     let engine = load_session(&dir.join("16_15.amc"), &LoadOptions::default()).unwrap();
-    let r = s.req(reqwest::Method::GET, &format!("{path}/{id}/frames"), &s.admin).send().await.unwrap();
-    assert_eq!(r.text().await.unwrap(), posetrack::formats::json::session_to_json(&engine));
+    let r = s
+        .req(
+            reqwest::Method::GET,
+            &format!("{path}/{id}/frames"),
+            &s.admin,
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        r.text().await.unwrap(),
+        posetrack::formats::json::session_to_json(&engine)
+    );
 
     // Wrong content type, bad subject fields.
     let (st, e) = s
-        .call(s.req(reqwest::Method::POST, &path, &s.admin).header("Content-Type", "application/xml").body("<x/>"))
+        .call(
+            s.req(reqwest::Method::POST, &path, &s.admin)
+                .header("Content-Type", "application/xml")
+                .body("<x/>"),
+        )
         .await;
     assert_eq!(st, 415, "{e}");
     let (st, e) = s.post("/api/v1/subjects", &s.admin, &json!({"name": "X", "segment_lengths": {"hip_width": 0.2, "thigh": -1.0, "shank": 0.4, "foot": 0.1}})).await;
     assert_eq!(st, 400, "{e}");
-    assert!(e["error"]["details"]["field"].as_str().unwrap().starts_with("segment_lengths"), "{e}");
-    let (st, e) = s.post("/api/v1/subjects", &s.admin, &json!({"name": "X", "colour": "red"})).await;
+    assert!(
+        e["error"]["details"]["field"]
+            .as_str()
+            .unwrap()
+            .starts_with("segment_lengths"),
+        "{e}"
+    );
+    let (st, e) = s
+        .post(
+            "/api/v1/subjects",
+            &s.admin,
+            &json!({"name": "X", "colour": "red"}),
+        )
+        .await;
     assert_eq!(st, 400);
     assert_eq!(e["error"]["details"]["field"], json!("colour"), "{e}");
-    let (st, e) = s.post(&format!("/api/v1/subjects/{sid}/models"), &s.admin, &json!({"session_ids": [id], "latent_dim": 0})).await;
+    let (st, e) = s
+        .post(
+            &format!("/api/v1/subjects/{sid}/models"),
+            &s.admin,
+            &json!({"session_ids": [id], "latent_dim": 0}),
+        )
+        .await;
     assert_eq!(st, 400);
     assert_eq!(e["error"]["details"]["field"], json!("latent_dim"), "{e}");
-    let (st, e) = s.post(&format!("/api/v1/subjects/{sid}/models"), &s.admin, &json!({"session_ids": [id, 999]})).await;
+    let (st, e) = s
+        .post(
+            &format!("/api/v1/subjects/{sid}/models"),
+            &s.admin,
+            &json!({"session_ids": [id, 999]}),
+        )
+        .await;
     assert_eq!(st, 404, "{e}");
-    assert_eq!(e["error"]["details"]["field"], json!("session_ids[1]"), "{e}");
+    assert_eq!(
+        e["error"]["details"]["field"],
+        json!("session_ids[1]"),
+        "{e}"
+    );
     s.stop().await;
 }
 
@@ -527,14 +804,29 @@ async fn bad_uploads_name_the_field_and_frame_and_store_nothing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn streams_survive_bad_samples_and_a_restart() {
     let mut s = TestServer::start("restart").await;
-    let (_, subj) = s.post("/api/v1/subjects", &s.admin, &json!({"name": "S"})).await;
+    let (_, subj) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
+        .await;
     let sid = subj["id"].as_i64().unwrap();
-    let files: Vec<_> = ["16_11", "16_13", "16_15"].iter().map(|n| data_file(&format!("{S16}/{n}.bvh"))).collect();
+    let files: Vec<_> = ["16_11", "16_13", "16_15"]
+        .iter()
+        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
+        .collect();
     let ids = upload_bvh(&s, &s.admin, sid, &files).await;
-    let (_, job) = s.post(&format!("/api/v1/subjects/{sid}/models"), &s.admin, &json!({"session_ids": ids})).await;
+    let (_, job) = s
+        .post(
+            &format!("/api/v1/subjects/{sid}/models"),
+            &s.admin,
+            &json!({"session_ids": ids}),
+        )
+        .await;
     let job = wait_for_job(&s, &s.admin, job["id"].as_i64().unwrap()).await;
     assert_eq!(job["status"], json!("done"), "{job}");
-    let trial = load_session(&data_file(&format!("{S16}/16_12.bvh")), &LoadOptions::with_noise(NoisePreset::Mems, 0)).unwrap();
+    let trial = load_session(
+        &data_file(&format!("{S16}/16_12.bvh")),
+        &LoadOptions::with_noise(NoisePreset::Mems, 0),
+    )
+    .unwrap();
 
     let mut gw = s.ws("/api/v1/ws/gateway", &s.admin).await;
     send(&mut gw, &json!({"type": "open", "subject_id": sid})).await;
@@ -549,7 +841,11 @@ async fn streams_survive_bad_samples_and_a_restart() {
     short["orientations"].as_array_mut().unwrap().pop();
     let back = sample_json(&trial.frames[3]);
     let no_t = json!({"orientations": []});
-    send(&mut gw, &json!({"type": "samples", "samples": [short, back, no_t, sample_json(&trial.frames[10])]})).await;
+    send(
+        &mut gw,
+        &json!({"type": "samples", "samples": [short, back, no_t, sample_json(&trial.frames[10])]}),
+    )
+    .await;
     let mut errors = Vec::new();
     loop {
         let m = recv(&mut gw).await;
@@ -582,7 +878,9 @@ async fn streams_survive_bad_samples_and_a_restart() {
     let s2 = TestServer::start_on(db).await;
     assert!(s2.admin.is_empty(), "no second admin token");
     let admin = s.admin.clone();
-    let (st, pos) = s2.get(&format!("/api/v1/subjects/{sid}/position"), &admin).await;
+    let (st, pos) = s2
+        .get(&format!("/api/v1/subjects/{sid}/position"), &admin)
+        .await;
     assert_eq!(st, 200, "{pos}");
     assert_eq!(pos["seq"], json!(11));
     assert_eq!(pos["x"], last["x"]);
@@ -599,41 +897,149 @@ async fn streams_survive_bad_samples_and_a_restart() {
     assert_eq!(e["seq"], json!(12));
     assert_eq!(e["x"], last["x"]);
     assert_eq!(e["cluster"], Value::Null);
-    let (_, track) = s2.get(&format!("/api/v1/subjects/{sid}/track"), &admin).await;
+    let (_, track) = s2
+        .get(&format!("/api/v1/subjects/{sid}/track"), &admin)
+        .await;
     assert_eq!(track["total"], json!(13));
     let mut s2 = s2;
     s2.stop().await;
 }
 
+/// An operator that does not read while a gateway streams fast falls behind; the gateway is
+/// never held up, and the operator skips ahead, told how many estimates it missed: what it
+/// received plus what it missed is everything, and it ends on the newest.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_operator_skips_ahead_and_is_told_how_many_it_missed() {
+    let mut s = TestServer::start("lag").await;
+    let (_, subj) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
+        .await;
+    let sid = subj["id"].as_i64().unwrap();
+    let files: Vec<_> = ["16_11", "16_13"]
+        .iter()
+        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
+        .collect();
+    let ids = upload_bvh(&s, &s.admin, sid, &files).await;
+    let (_, job) = s
+        .post(
+            &format!("/api/v1/subjects/{sid}/models"),
+            &s.admin,
+            &json!({"session_ids": ids}),
+        )
+        .await;
+    assert_eq!(
+        wait_for_job(&s, &s.admin, job["id"].as_i64().unwrap()).await["status"],
+        json!("done")
+    );
+    let trial = load_session(&files[0], &LoadOptions::with_noise(NoisePreset::Mems, 0)).unwrap();
+
+    let mut live = s.ws_small_buffer("/api/v1/ws/live", &s.admin).await;
+    assert_eq!(recv(&mut live).await["type"], json!("snapshot"));
+    let mut gw = s.ws("/api/v1/ws/gateway", &s.admin).await;
+    send(&mut gw, &json!({"type": "open", "subject_id": sid})).await;
+    recv(&mut gw).await;
+    // 60,000 samples (the trial over and over, time running on) in batches of 1,000, while the
+    // operator reads nothing.
+    let (total, per_batch) = (60_000usize, 1000usize);
+    let dur = trial.frames.last().unwrap().t - trial.frames[0].t + 1.0 / 30.0;
+    let mut k = 0usize;
+    while k < total {
+        let batch: Vec<Value> = (k..k + per_batch)
+            .map(|i| {
+                let f = &trial.frames[i % trial.frames.len()];
+                let mut v = sample_json(f);
+                v["t"] = json!(f.t + (i / trial.frames.len()) as f64 * dur);
+                v
+            })
+            .collect();
+        send(&mut gw, &json!({"type": "samples", "samples": batch})).await;
+        assert_eq!(read_estimates(&mut gw, per_batch).await.len(), per_batch);
+        k += per_batch;
+    }
+    let (mut received, mut missed, mut lags) = (0usize, 0usize, 0usize);
+    loop {
+        let m = recv(&mut live).await;
+        match m["type"].as_str().unwrap() {
+            "estimate" => {
+                received += 1;
+                if m["seq"].as_u64().unwrap() as usize == total - 1 {
+                    break;
+                }
+            }
+            "lagged" => {
+                lags += 1;
+                missed += m["missed"].as_u64().unwrap() as usize;
+            }
+            other => panic!("unexpected {other}"),
+        }
+    }
+    assert!(lags >= 1, "the operator fell behind ({received} received)");
+    assert!(missed > 0);
+    assert_eq!(
+        received + missed,
+        total,
+        "received {received} + missed {missed}"
+    );
+    s.stop().await;
+}
+
 async fn send_raw(ws: &mut Ws, t: &str) {
     use futures_util::SinkExt;
-    ws.send(tokio_tungstenite::tungstenite::Message::Text(t.to_string().into()))
-        .await
-        .unwrap();
+    ws.send(tokio_tungstenite::tungstenite::Message::Text(
+        t.to_string().into(),
+    ))
+    .await
+    .unwrap();
 }
 
 /// The committed OpenAPI document is the one the code generates, and the server serves it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_committed_openapi_document_is_current() {
     let generated = posetrack::http::openapi_json();
-    let committed = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json"))
-        .expect("openapi/openapi.json is committed");
+    let committed =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json"))
+            .expect("openapi/openapi.json is committed");
     assert!(
         committed == generated,
         "openapi/openapi.json is out of date: run `cargo run -- openapi > openapi/openapi.json`"
     );
     let mut s = TestServer::start("openapi").await;
-    let served: Value = s.http.get(s.url("/api/v1/openapi.json")).send().await.unwrap().json().await.unwrap();
+    let served: Value = s
+        .http
+        .get(s.url("/api/v1/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(served, serde_json::from_str::<Value>(&generated).unwrap());
-    for p in ["/api/v1/subjects/{id}/sessions", "/api/v1/jobs/{id}", "/api/v1/evaluations", "/api/v1/subjects/{id}/track", "/api/v1/ws/gateway"] {
+    for p in [
+        "/api/v1/subjects/{id}/sessions",
+        "/api/v1/jobs/{id}",
+        "/api/v1/evaluations",
+        "/api/v1/subjects/{id}/track",
+        "/api/v1/ws/gateway",
+    ] {
         assert!(served["paths"].get(p).is_some(), "{p} documented");
     }
     let docs = s.http.get(s.url("/docs/")).send().await.unwrap();
     assert_eq!(docs.status().as_u16(), 200);
     let html = docs.text().await.unwrap();
     assert!(html.contains("swagger"), "the Swagger UI page");
-    assert!(!html.contains("https://"), "the docs page loads nothing from the internet");
-    let index = s.http.get(s.url("/")).send().await.unwrap().text().await.unwrap();
+    assert!(
+        !html.contains("https://"),
+        "the docs page loads nothing from the internet"
+    );
+    let index = s
+        .http
+        .get(s.url("/"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     assert!(index.contains("posetrack"));
     s.stop().await;
 }

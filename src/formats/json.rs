@@ -33,12 +33,13 @@
 //!
 //! # Exact numbers
 //!
-//! serde_json (without its `float_roundtrip` feature, which this crate does not enable) parses
-//! decimals on a fast path that is off by one unit in the last place for about one value in five
-//! (`0.9008966719419211` reads back as `0.9008966719419212`). So the reader here has its own small
-//! JSON parser that reads every number with [`str::parse::<f64>`] (correctly rounded) into a
-//! [`serde_json::Value`], and deserializes the session from that: a write followed by a read gives
-//! back every `f64` bit for bit.
+//! serde_json without its `float_roundtrip` feature parses decimals on a fast path that is off by
+//! one unit in the last place for about one value in five (`0.9008966719419211` reads back as
+//! `0.9008966719419212`). The crate now enables that feature (the service's WebSocket messages
+//! need exact numbers too), but the reader here keeps its own small JSON parser: it reads every
+//! number with [`str::parse::<f64>`] (correctly rounded) into a [`serde_json::Value`] and records
+//! the path and line of every value for error messages, then deserializes the session from that:
+//! a write followed by a read gives back every `f64` bit for bit.
 //!
 //! # Errors
 //!

@@ -69,15 +69,18 @@ pub struct Health {
     pub status: String,
     /// SQLite journal mode (`wal`).
     pub journal_mode: String,
+    /// Whether SQLite enforces foreign keys (true).
+    pub foreign_keys: bool,
 }
 
 #[utoipa::path(get, path = "/healthz", tag = "health",
     responses((status = 200, body = Health), (status = 500, body = error::ErrorBody)))]
 async fn healthz(State(state): State<Arc<AppState>>) -> error::ApiResult<Json<Health>> {
-    let (mode, _) = state.store.pragmas().await?;
+    let (mode, fk) = state.store.pragmas().await?;
     Ok(Json(Health {
         status: "ok".into(),
         journal_mode: mode,
+        foreign_keys: fk,
     }))
 }
 

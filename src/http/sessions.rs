@@ -196,7 +196,7 @@ async fn from_multipart(mut mp: Multipart) -> ApiResult<Vec<NewSession>> {
             }
         }
     }
-    if asf.is_some() != !amcs.is_empty() {
+    if asf.is_some() == amcs.is_empty() {
         return Err(ApiError::invalid(
             if asf.is_some() { "amc" } else { "asf" },
             "an ASF skeleton needs at least one amc part, and amc parts need the asf part",

@@ -125,10 +125,10 @@ struct SampleMsg {
 }
 
 fn serde_field(msg: &str) -> String {
-    if msg.contains("field") {
-        if let Some(f) = msg.split('`').nth(1) {
-            return f.to_string();
-        }
+    if msg.contains("field")
+        && let Some(f) = msg.split('`').nth(1)
+    {
+        return f.to_string();
     }
     String::new()
 }

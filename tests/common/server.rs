@@ -11,19 +11,16 @@ use std::time::Duration;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
-pub type Ws = tokio_tungstenite::WebSocketStream<
-    tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
->;
+pub type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 static COUNTER: AtomicU32 = AtomicU32::new(0);
 
 /// A fresh directory under the target directory for one test's database.
 pub fn fresh_dir(name: &str) -> PathBuf {
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!(
-        "service-{name}-{}-{n}",
-        std::process::id()
-    ));
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("service-{name}-{}-{n}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
@@ -43,7 +40,10 @@ impl TestServer {
     pub async fn start(name: &str) -> TestServer {
         let db = fresh_dir(name).join("posetrack.db");
         let mut s = TestServer::start_on(db).await;
-        assert!(!s.admin.is_empty(), "a fresh database prints an admin token");
+        assert!(
+            !s.admin.is_empty(),
+            "a fresh database prints an admin token"
+        );
         s.admin = s.admin.clone();
         s
     }
@@ -81,9 +81,7 @@ impl TestServer {
 
     /// A request with a bearer token.
     pub fn req(&self, method: reqwest::Method, path: &str, token: &str) -> reqwest::RequestBuilder {
-        self.http
-            .request(method, self.url(path))
-            .bearer_auth(token)
+        self.http.request(method, self.url(path)).bearer_auth(token)
     }
 
     /// Sends and returns (status, JSON body).
@@ -123,12 +121,33 @@ impl TestServer {
 
     /// Opens a WebSocket with the token in the Authorization header.
     pub async fn ws(&self, path: &str, token: &str) -> Ws {
-        let mut req = format!("{}{path}", self.ws_base).into_client_request().unwrap();
-        req.headers_mut().insert(
-            "Authorization",
-            format!("Bearer {token}").parse().unwrap(),
-        );
-        let (ws, _) = tokio_tungstenite::connect_async(req).await.expect("ws connects");
+        let mut req = format!("{}{path}", self.ws_base)
+            .into_client_request()
+            .unwrap();
+        req.headers_mut()
+            .insert("Authorization", format!("Bearer {token}").parse().unwrap());
+        let (ws, _) = tokio_tungstenite::connect_async(req)
+            .await
+            .expect("ws connects");
+        ws
+    }
+
+    /// Opens a WebSocket whose TCP receive buffer is small (4 KiB), as a slow client on a poor
+    /// link: the server's sends block soon after the client stops reading.
+    pub async fn ws_small_buffer(&self, path: &str, token: &str) -> Ws {
+        let mut req = format!("{}{path}", self.ws_base)
+            .into_client_request()
+            .unwrap();
+        req.headers_mut()
+            .insert("Authorization", format!("Bearer {token}").parse().unwrap());
+        let addr = self.server.as_ref().unwrap().addr;
+        let sock = tokio::net::TcpSocket::new_v4().unwrap();
+        sock.set_recv_buffer_size(4096).unwrap();
+        let tcp = sock.connect(addr).await.unwrap();
+        let (ws, _) =
+            tokio_tungstenite::client_async(req, tokio_tungstenite::MaybeTlsStream::Plain(tcp))
+                .await
+                .expect("ws connects");
         ws
     }
 
@@ -136,7 +155,9 @@ impl TestServer {
     pub async fn ws_query(&self, path: &str, token: &str) -> Ws {
         let sep = if path.contains('?') { '&' } else { '?' };
         let url = format!("{}{path}{sep}token={token}", self.ws_base);
-        let (ws, _) = tokio_tungstenite::connect_async(url).await.expect("ws connects");
+        let (ws, _) = tokio_tungstenite::connect_async(url)
+            .await
+            .expect("ws connects");
         ws
     }
 }

@@ -1,0 +1,31 @@
+# posetrack: the HTTP/WebSocket service in a small image.
+# Build: docker build -t posetrack .
+# Run:   docker run -p 8080:8080 -v posetrack-data:/data posetrack
+
+FROM rust:1.95-bookworm AS build
+WORKDIR /src
+# Dependencies first, so that source edits do not rebuild them.
+COPY Cargo.toml Cargo.lock ./
+RUN mkdir -p src benches && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
+    && echo 'fn main() {}' > benches/engine.rs \
+    && cargo build --release --locked \
+    && rm -rf src benches
+COPY src src
+COPY migrations migrations
+COPY benches benches
+RUN touch src/main.rs src/lib.rs && cargo build --release --locked --bin posetrack
+
+FROM debian:bookworm-slim
+RUN useradd --system --uid 10001 --home-dir /app posetrack \
+    && mkdir -p /data /app && chown posetrack /data
+WORKDIR /app
+COPY --from=build /src/target/release/posetrack /usr/local/bin/posetrack
+COPY static /app/static
+ENV POSETRACK_DB=/data/posetrack.db \
+    POSETRACK_BIND=0.0.0.0:8080 \
+    POSETRACK_STATIC=/app/static
+VOLUME ["/data"]
+EXPOSE 8080
+USER posetrack
+# SIGTERM (docker stop) shuts down gracefully.
+CMD ["posetrack", "serve"]
