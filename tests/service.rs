@@ -983,6 +983,68 @@ async fn a_slow_operator_skips_ahead_and_is_told_how_many_it_missed() {
     s.stop().await;
 }
 
+/// The binary: `posetrack serve` creates the database, prints an admin token on the first start
+/// only, answers with it, and exits cleanly on SIGTERM.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_binary_prints_one_admin_token_and_stops_on_sigterm() {
+    use tokio::io::AsyncBufReadExt;
+    let db = common::server::fresh_dir("sigterm").join("posetrack.db");
+    for first in [true, false] {
+        let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_posetrack"))
+            .arg("serve")
+            .arg("--db")
+            .arg(&db)
+            .args(["--bind", "127.0.0.1:0"])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .kill_on_drop(true)
+            .spawn()
+            .unwrap();
+        let mut lines = tokio::io::BufReader::new(child.stdout.take().unwrap()).lines();
+        let (mut token, mut addr) = (None, None);
+        while let Some(l) = tokio::time::timeout(Duration::from_secs(30), lines.next_line())
+            .await
+            .unwrap()
+            .unwrap()
+        {
+            if l.starts_with("pt_") {
+                token = Some(l.clone());
+            }
+            if let Some(a) = l.strip_prefix("posetrack listening on ") {
+                addr = Some(a.to_string());
+                break;
+            }
+        }
+        let addr = addr.expect("the listening line");
+        assert!(db.exists());
+        if first {
+            let token = token.expect("an admin token on the first start");
+            let r = reqwest::Client::new()
+                .get(format!("{addr}/api/v1/subjects"))
+                .bearer_auth(&token)
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status().as_u16(), 200);
+        } else {
+            assert!(token.is_none(), "no second admin token");
+        }
+        let pid = child.id().unwrap().to_string();
+        assert!(
+            std::process::Command::new("kill")
+                .args(["-TERM", &pid])
+                .status()
+                .unwrap()
+                .success()
+        );
+        let status = tokio::time::timeout(Duration::from_secs(30), child.wait())
+            .await
+            .expect("exits after SIGTERM")
+            .unwrap();
+        assert!(status.success(), "{status:?}");
+    }
+}
+
 async fn send_raw(ws: &mut Ws, t: &str) {
     use futures_util::SinkExt;
     ws.send(tokio_tungstenite::tungstenite::Message::Text(

@@ -260,7 +260,7 @@ pub async fn upload_session(
             from_multipart(mp).await?
         }
         "application/json" | "text/csv" => {
-            let bytes = axum::body::to_bytes(req.into_body(), usize::MAX)
+            let bytes = axum::body::to_bytes(req.into_body(), super::MAX_BODY_BYTES)
                 .await
                 .map_err(|e| ApiError::invalid("body", format!("body: {e}")))?;
             let text = text_of("body", &bytes)?;
