@@ -50,6 +50,29 @@ async fn upload_bvh(
     sessions.iter().map(|x| x["id"].as_i64().unwrap()).collect()
 }
 
+/// A subject with the given S16 trials uploaded (mems, seed 0) and a model trained on them.
+async fn trained_subject(s: &TestServer, trials: &[&str]) -> (i64, Vec<std::path::PathBuf>) {
+    let (_, subj) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
+        .await;
+    let sid = subj["id"].as_i64().unwrap();
+    let files: Vec<_> = trials
+        .iter()
+        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
+        .collect();
+    let ids = upload_bvh(s, &s.admin, sid, &files).await;
+    let (_, job) = s
+        .post(
+            &format!("/api/v1/subjects/{sid}/models"),
+            &s.admin,
+            &json!({"session_ids": ids}),
+        )
+        .await;
+    let job = wait_for_job(s, &s.admin, job["id"].as_i64().unwrap()).await;
+    assert_eq!(job["status"], json!("done"), "{job}");
+    (sid, files)
+}
+
 async fn wait_for_job(s: &TestServer, token: &str, job: i64) -> Value {
     let mut last_progress = 0.0;
     for _ in 0..1200 {
@@ -804,24 +827,7 @@ async fn bad_uploads_name_the_field_and_frame_and_store_nothing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn streams_survive_bad_samples_and_a_restart() {
     let mut s = TestServer::start("restart").await;
-    let (_, subj) = s
-        .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
-        .await;
-    let sid = subj["id"].as_i64().unwrap();
-    let files: Vec<_> = ["16_11", "16_13", "16_15"]
-        .iter()
-        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
-        .collect();
-    let ids = upload_bvh(&s, &s.admin, sid, &files).await;
-    let (_, job) = s
-        .post(
-            &format!("/api/v1/subjects/{sid}/models"),
-            &s.admin,
-            &json!({"session_ids": ids}),
-        )
-        .await;
-    let job = wait_for_job(&s, &s.admin, job["id"].as_i64().unwrap()).await;
-    assert_eq!(job["status"], json!("done"), "{job}");
+    let (sid, _) = trained_subject(&s, &["16_11", "16_13", "16_15"]).await;
     let trial = load_session(
         &data_file(&format!("{S16}/16_12.bvh")),
         &LoadOptions::with_noise(NoisePreset::Mems, 0),
@@ -911,26 +917,7 @@ async fn streams_survive_bad_samples_and_a_restart() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_slow_operator_skips_ahead_and_is_told_how_many_it_missed() {
     let mut s = TestServer::start("lag").await;
-    let (_, subj) = s
-        .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
-        .await;
-    let sid = subj["id"].as_i64().unwrap();
-    let files: Vec<_> = ["16_11", "16_13"]
-        .iter()
-        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
-        .collect();
-    let ids = upload_bvh(&s, &s.admin, sid, &files).await;
-    let (_, job) = s
-        .post(
-            &format!("/api/v1/subjects/{sid}/models"),
-            &s.admin,
-            &json!({"session_ids": ids}),
-        )
-        .await;
-    assert_eq!(
-        wait_for_job(&s, &s.admin, job["id"].as_i64().unwrap()).await["status"],
-        json!("done")
-    );
+    let (sid, files) = trained_subject(&s, &["16_11", "16_13"]).await;
     let trial = load_session(&files[0], &LoadOptions::with_noise(NoisePreset::Mems, 0)).unwrap();
 
     let mut live = s.ws_small_buffer("/api/v1/ws/live", &s.admin).await;

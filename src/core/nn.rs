@@ -135,8 +135,7 @@ impl NearestIndex {
         let q: [f64; D] = q[..D].try_into().expect("query of length d");
         let cols: [&[f64]; D] =
             std::array::from_fn(|k| &self.columns[k * stride..(k + 1) * stride]);
-        let mut best_s = [f64::INFINITY; LANES];
-        let mut best_i = [u32::MAX; LANES];
+        let mut lanes = Lanes::new();
         for c in 0..stride / LANES {
             let base = c * LANES;
             let mut s = [0.0f64; LANES];
@@ -147,19 +146,14 @@ impl NearestIndex {
                     s[j] += a * a;
                 }
             }
-            for j in 0..LANES {
-                let better = s[j] < best_s[j];
-                best_s[j] = if better { s[j] } else { best_s[j] };
-                best_i[j] = if better { (base + j) as u32 } else { best_i[j] };
-            }
+            lanes.offer(base, &s);
         }
-        merge_lanes(best_s, best_i)
+        lanes.best()
     }
 
     fn scan_columns_any(&self, q: &[f64]) -> (usize, f64) {
         let stride = self.stride;
-        let mut best_s = [f64::INFINITY; LANES];
-        let mut best_i = [u32::MAX; LANES];
+        let mut lanes = Lanes::new();
         for base in (0..stride).step_by(LANES) {
             let mut s = [0.0f64; LANES];
             for (k, &qk) in q.iter().enumerate().take(self.d) {
@@ -169,13 +163,9 @@ impl NearestIndex {
                     s[j] += a * a;
                 }
             }
-            for j in 0..LANES {
-                let better = s[j] < best_s[j];
-                best_s[j] = if better { s[j] } else { best_s[j] };
-                best_i[j] = if better { (base + j) as u32 } else { best_i[j] };
-            }
+            lanes.offer(base, &s);
         }
-        merge_lanes(best_s, best_i)
+        lanes.best()
     }
 
     #[inline]
@@ -223,16 +213,43 @@ impl NearestIndex {
     }
 }
 
-/// Merges the lanes' minima: the smallest distance, ties to the lower index.
-#[inline]
-fn merge_lanes(best_s: [f64; LANES], best_i: [u32; LANES]) -> (usize, f64) {
-    let mut best = (best_i[0], best_s[0]);
-    for j in 1..LANES {
-        if best_s[j] < best.1 || (best_s[j] == best.1 && best_i[j] < best.0) {
-            best = (best_i[j], best_s[j]);
+/// Each lane's lowest distance so far and its index.
+struct Lanes {
+    s: [f64; LANES],
+    i: [u32; LANES],
+}
+
+impl Lanes {
+    #[inline(always)]
+    fn new() -> Lanes {
+        Lanes {
+            s: [f64::INFINITY; LANES],
+            i: [u32::MAX; LANES],
         }
     }
-    (best.0 as usize, best.1)
+
+    /// Offers the distances of points `base..base + LANES`; a lane keeps a strictly smaller one
+    /// (branch-free selects).
+    #[inline(always)]
+    fn offer(&mut self, base: usize, s: &[f64; LANES]) {
+        for (j, (&d, (bs, bi))) in s.iter().zip(self.s.iter_mut().zip(&mut self.i)).enumerate() {
+            let better = d < *bs;
+            *bs = if better { d } else { *bs };
+            *bi = if better { (base + j) as u32 } else { *bi };
+        }
+    }
+
+    /// Merges the lanes' minima: the smallest distance, ties to the lower index.
+    #[inline(always)]
+    fn best(self) -> (usize, f64) {
+        let mut best = (self.i[0], self.s[0]);
+        for j in 1..LANES {
+            if self.s[j] < best.1 || (self.s[j] == best.1 && self.i[j] < best.0) {
+                best = (self.i[j], self.s[j]);
+            }
+        }
+        (best.0 as usize, best.1)
+    }
 }
 
 fn build(
