@@ -11,9 +11,11 @@
 //! - [`service`]: the service's application layer: tokens, training jobs, live tracking, uploads,
 //!   evaluations.
 //! - [`http`]: the HTTP and WebSocket API (axum, utoipa), `posetrack serve`.
+//! - [`client`]: a minimal gateway client (replays a session through the gateway socket).
 //! - [`cli`]: the `posetrack` command line.
 
 pub mod cli;
+pub mod client;
 pub mod core;
 pub mod formats;
 pub mod http;

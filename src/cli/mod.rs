@@ -2,6 +2,7 @@
 //! thin shell over [`crate::protocols`], [`crate::core`] and [`crate::http`]; nothing numeric happens
 //! here.
 
+mod demo;
 mod eval;
 mod import;
 mod serve;
@@ -29,6 +30,9 @@ pub enum Command {
     /// Manage access tokens.
     #[command(subcommand)]
     Token(serve::TokenCommand),
+    /// Start the service on a fresh database, train on the protocol-L trials and replay the long
+    /// walks through the gateway socket, for the dashboard.
+    Demo(demo::DemoArgs),
     /// Print the OpenAPI document (`posetrack openapi > openapi/openapi.json`).
     Openapi,
 }
@@ -42,6 +46,7 @@ pub fn main() -> ExitCode {
         Command::Serve(a) => serve::serve(a),
         Command::Token(c) => serve::token(c),
         Command::Openapi => serve::openapi(),
+        Command::Demo(a) => demo::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,286 @@
+//! `posetrack demo`: the service on a fresh database, brought to life through its own API.
+//!
+//! It creates a subject, uploads the protocol-L training trials (BVH through virtual sensors,
+//! `mems`), trains a model, uploads and evaluates the long walks, and then replays the walks
+//! through the gateway WebSocket at real time (or `--speed` times faster), over and over, until
+//! Ctrl-C. Everything goes over HTTP and WebSocket exactly as a gateway and an analyst would.
+
+use crate::core::sensors::NoisePreset;
+use crate::core::session::CaptureSession;
+use crate::http::{Server, ServerConfig, default_static_dir};
+use crate::protocols::{self, LoadOptions, Protocol};
+use clap::Args;
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Options of `posetrack demo`.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// The data directory (the layout of `../shared/data`).
+    #[arg(long, env = "POSETRACK_DATA", default_value = "../shared/data")]
+    pub data: PathBuf,
+    /// Replay speed: 1 is real time.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub bind: String,
+    /// Database file (default: a fresh one in a new temporary directory).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+    /// Directory of the web pages.
+    #[arg(long, env = "POSETRACK_STATIC")]
+    pub static_dir: Option<PathBuf>,
+    /// Stop after one pass over the walks instead of looping.
+    #[arg(long)]
+    pub once: bool,
+}
+
+const WHERE_TO_GET_DATA: &str = "\
+posetrack demo needs motion capture to train on and to replay. It looks for the layout of the
+project's shared data directory:
+  DIR/cmu/subject16_snu_retargeted_30fps/16_11.bvh ... 16_58.bvh   (CMU subject 16, retargeted)
+  DIR/snu_long_walks_30fps/walk_*.bvh                              (the eight long walks)
+Point --data (or POSETRACK_DATA) at such a directory, e.g. ../shared/data beside this repository.
+The trials are those of the CMU Graphics Lab Motion Capture Database (mocap.cs.cmu.edu), subject 16;
+the CMU originals (16.asf and 16_NN.amc) can be uploaded through the API as well (the ASF/AMC importer
+reads them: POST /api/v1/subjects/{id}/sessions with an asf part and amc parts).";
+
+fn check_data(dir: &Path) -> Result<(Vec<PathBuf>, Vec<PathBuf>), String> {
+    let split = Protocol::L.splits(dir).remove(0);
+    let missing: Vec<&PathBuf> = split
+        .train
+        .iter()
+        .chain(&split.test)
+        .filter(|p| !p.is_file())
+        .collect();
+    if !missing.is_empty() {
+        return Err(format!(
+            "no demo data in {} ({} of {} files missing, e.g. {})\n\n{WHERE_TO_GET_DATA}",
+            dir.display(),
+            missing.len(),
+            split.train.len() + split.test.len(),
+            missing[0].display()
+        ));
+    }
+    Ok((split.train, split.test))
+}
+
+struct Client {
+    http: reqwest::Client,
+    base: String,
+    token: String,
+}
+
+impl Client {
+    async fn call(&self, rb: reqwest::RequestBuilder) -> Result<Value, String> {
+        let r = rb
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .map_err(|e| e.to_string())?;
+        let status = r.status();
+        let v: Value = r.json().await.map_err(|e| e.to_string())?;
+        if !status.is_success() {
+            return Err(format!("{status}: {}", v["error"]["message"]));
+        }
+        Ok(v)
+    }
+    async fn post(&self, path: &str, body: Value) -> Result<Value, String> {
+        self.call(self.http.post(format!("{}{path}", self.base)).json(&body))
+            .await
+    }
+    async fn get(&self, path: &str) -> Result<Value, String> {
+        self.call(self.http.get(format!("{}{path}", self.base)))
+            .await
+    }
+    async fn upload(&self, subject: i64, files: &[PathBuf]) -> Result<Vec<i64>, String> {
+        let mut form = reqwest::multipart::Form::new()
+            .text("noise", "mems")
+            .text("seed", "0");
+        for f in files {
+            let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            form = form.part(
+                "file",
+                reqwest::multipart::Part::bytes(bytes).file_name(name),
+            );
+        }
+        let v = self
+            .call(
+                self.http
+                    .post(format!("{}/api/v1/subjects/{subject}/sessions", self.base))
+                    .multipart(form),
+            )
+            .await?;
+        Ok(v["sessions"]
+            .as_array()
+            .map(|a| a.iter().filter_map(|s| s["id"].as_i64()).collect())
+            .unwrap_or_default())
+    }
+}
+
+/// Runs `posetrack demo`.
+pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
+    if !(a.speed.is_finite() && a.speed > 0.0) {
+        return Err("--speed must be a positive number".into());
+    }
+    let (train, walks) = check_data(&a.data)?;
+    super::serve::init_tracing();
+    let db = match &a.db {
+        Some(p) => p.clone(),
+        None => {
+            let dir = std::env::temp_dir().join(format!("posetrack-demo-{}", std::process::id()));
+            std::fs::create_dir_all(&dir)?;
+            dir.join("posetrack.db")
+        }
+    };
+    if db.exists() {
+        return Err(format!(
+            "{} exists; the demo starts on a fresh database",
+            db.display()
+        )
+        .into());
+    }
+    let cfg = ServerConfig {
+        db,
+        bind: a.bind.clone(),
+        static_dir: a.static_dir.clone().unwrap_or_else(default_static_dir),
+    };
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?
+        .block_on(demo(cfg, train, walks, a.speed, a.once))
+}
+
+async fn demo(
+    cfg: ServerConfig,
+    train: Vec<PathBuf>,
+    walks: Vec<PathBuf>,
+    speed: f64,
+    once: bool,
+) -> Result<(), Box<dyn std::error::Error>> {
+    let server = Server::start(cfg.clone()).await?;
+    let admin = server
+        .admin_token
+        .clone()
+        .ok_or("fresh database has an admin token")?;
+    let addr = server.addr;
+    let c = Client {
+        http: reqwest::Client::new(),
+        base: format!("http://{addr}"),
+        token: admin.clone(),
+    };
+    println!(
+        "posetrack demo: service on http://{addr} (database {})",
+        cfg.db.display()
+    );
+    let subject = c
+        .post(
+            "/api/v1/subjects",
+            json!({"name": "S16", "metadata": {"source": "CMU subject 16 (demo)"}}),
+        )
+        .await?;
+    let sid = subject["id"].as_i64().ok_or("subject id")?;
+    println!(
+        "uploading {} training trials (BVH, virtual sensors, mems) ...",
+        train.len()
+    );
+    let train_ids = c.upload(sid, &train).await?;
+    println!("uploading the {} long walks ...", walks.len());
+    let walk_ids = c.upload(sid, &walks).await?;
+    let job = c
+        .post(
+            &format!("/api/v1/subjects/{sid}/models"),
+            json!({"session_ids": train_ids, "seed": 0}),
+        )
+        .await?;
+    let job_id = job["id"].as_i64().ok_or("job id")?;
+    loop {
+        let j = c.get(&format!("/api/v1/jobs/{job_id}")).await?;
+        match j["status"].as_str() {
+            Some("done") => break,
+            Some("failed") => return Err(format!("training failed: {}", j["error"]).into()),
+            _ => {
+                print!(
+                    "\rtraining: {:>3.0} % ({})   ",
+                    100.0 * j["progress"].as_f64().unwrap_or(0.0),
+                    j["stage"].as_str().unwrap_or("queued")
+                );
+                use std::io::Write;
+                let _ = std::io::stdout().flush();
+                tokio::time::sleep(Duration::from_millis(300)).await;
+            }
+        }
+    }
+    println!("\rtraining: done, model version 1          ");
+    let ev = c
+        .post(
+            "/api/v1/evaluations",
+            json!({"subject_id": sid, "session_ids": walk_ids, "max_points": 1000}),
+        )
+        .await?;
+    let s = &ev["result"]["summary"];
+    println!(
+        "evaluation {} on the long walks: PDE median {:.1} % (double integration {:.1} %), manifold wins {} of {} on final error",
+        ev["id"],
+        s["manifold"]["median_pde_percent"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        s["double_integration"]["median_pde_percent"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        s["manifold_wins_final_error"],
+        s["trials"]
+    );
+    let operator = c
+        .post(
+            "/api/v1/tokens",
+            json!({"role": "operator", "label": "demo operator"}),
+        )
+        .await?;
+    let gateway = c
+        .post(
+            "/api/v1/tokens",
+            json!({"role": "gateway", "subjects": [sid], "label": "demo gateway"}),
+        )
+        .await?;
+    let operator = operator["token"].as_str().unwrap_or_default().to_string();
+    let gateway = gateway["token"].as_str().unwrap_or_default().to_string();
+    println!();
+    println!("Dashboard:       http://{addr}/#/live");
+    println!("Evaluation:      http://{addr}/#/evaluations/{}", ev["id"]);
+    println!("Operator token:  {operator}");
+    println!("Admin token:     {admin}");
+    println!("Replaying the long walks through the gateway socket at {speed}x; Ctrl-C stops.");
+    let opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
+    let sessions: Vec<CaptureSession> = walks
+        .iter()
+        .map(|p| protocols::load_session(p, &opts))
+        .collect::<Result<_, _>>()?;
+    let ws_url = format!("ws://{addr}/api/v1/ws/gateway?token={gateway}");
+    let replay = async {
+        loop {
+            for s in &sessions {
+                println!("  walking {} ({:.0} s)", s.name, s.duration() / speed);
+                if let Err(e) = crate::client::replay_session(&ws_url, sid, s, speed).await {
+                    eprintln!("replay of {}: {e}", s.name);
+                }
+            }
+            if once {
+                break;
+            }
+        }
+    };
+    tokio::select! {
+        _ = replay => {},
+        _ = crate::http::stop_signal() => {},
+    }
+    println!("stopping");
+    server.shutdown().await;
+    Ok(())
+}
