@@ -1,0 +1,251 @@
+//! The dashboard in a real browser: headless Chromium (Debian's `chromium`) driven by
+//! playwright-core scripts in `tests/browser/`, against a real server with a gateway replaying a
+//! real trial. `scripts/test` installs both (Chromium from Debian, playwright-core from npm) before
+//! `cargo test`. Screenshots go to `target/browser/`.
+
+mod common;
+
+use common::server::TestServer;
+use common::{data_dir, data_file};
+use posetrack::core::sensors::NoisePreset;
+use posetrack::protocols::{LoadOptions, Protocol, load_session};
+use serde_json::{Value, json};
+use std::path::PathBuf;
+use std::time::Duration;
+
+const S16: &str = "cmu/subject16_snu_retargeted_30fps";
+
+fn chromium() -> String {
+    let c = std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+    assert!(
+        std::path::Path::new(&c).exists(),
+        "Chromium not found at {c}: run scripts/test, which installs Debian's chromium (or set CHROMIUM)"
+    );
+    c
+}
+
+fn browser_dir() -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/browser");
+    assert!(
+        d.join("node_modules/playwright-core").is_dir(),
+        "playwright-core is not installed: run scripts/test (npm ci in tests/browser)"
+    );
+    d
+}
+
+fn shot_dir() -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/browser");
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Runs a script with node; returns its last stdout line as JSON.
+async fn node(script: &str, env: &[(&str, String)]) -> Value {
+    let dir = browser_dir();
+    let mut cmd = tokio::process::Command::new("node");
+    cmd.arg(dir.join(script))
+        .current_dir(&dir)
+        .env("CHROMIUM", chromium())
+        .env("SHOT_DIR", shot_dir());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let out = tokio::time::timeout(Duration::from_secs(300), cmd.output())
+        .await
+        .expect("the browser script finishes within 5 minutes")
+        .expect("node runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "{script} failed ({:?})\nstdout:\n{stdout}\nstderr:\n{stderr}",
+        out.status
+    );
+    let last = stdout.lines().rev().find(|l| l.trim_start().starts_with('{'));
+    let v: Value = serde_json::from_str(last.expect("a JSON result line")).unwrap();
+    assert_eq!(v["ok"], json!(true), "{v}");
+    v
+}
+
+async fn upload(s: &TestServer, sid: i64, files: &[PathBuf]) -> Vec<i64> {
+    let mut form = reqwest::multipart::Form::new()
+        .text("noise", "mems")
+        .text("seed", "0");
+    for f in files {
+        let name = f.file_name().unwrap().to_string_lossy().into_owned();
+        form = form.part(
+            "file",
+            reqwest::multipart::Part::bytes(std::fs::read(f).unwrap()).file_name(name),
+        );
+    }
+    let (st, v) = s
+        .call(
+            s.req(
+                reqwest::Method::POST,
+                &format!("/api/v1/subjects/{sid}/sessions"),
+                &s.admin,
+            )
+            .multipart(form),
+        )
+        .await;
+    assert_eq!(st, 201, "{v}");
+    v["sessions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["id"].as_i64().unwrap())
+        .collect()
+}
+
+async fn train(s: &TestServer, sid: i64, ids: &[i64]) {
+    let (st, job) = s
+        .post(
+            &format!("/api/v1/subjects/{sid}/models"),
+            &s.admin,
+            &json!({"session_ids": ids}),
+        )
+        .await;
+    assert_eq!(st, 202, "{job}");
+    for _ in 0..1200 {
+        let (_, j) = s.get(&format!("/api/v1/jobs/{}", job["id"]), &s.admin).await;
+        match j["status"].as_str().unwrap() {
+            "done" => return,
+            "failed" => panic!("training failed: {j}"),
+            _ => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+    panic!("training did not finish");
+}
+
+/// The live marker follows a replayed trial and agrees with `GET .../position` within 1 cm; the
+/// evaluation page draws both error curves and the trajectories; a bad upload shows the
+/// server's error; a missing token shows the sign-in message; nothing is fetched from outside.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dashboard_in_a_real_browser() {
+    let mut s = TestServer::start("browser").await;
+    let (_, subj) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "S16"}))
+        .await;
+    let sid = subj["id"].as_i64().unwrap();
+    let split = &Protocol::A.splits(&data_dir())[0];
+    let train_ids = upload(&s, sid, &split.train).await;
+    let test_ids = upload(&s, sid, &split.test[..3]).await;
+    train(&s, sid, &train_ids).await;
+    let (st, ev) = s
+        .post(
+            "/api/v1/evaluations",
+            &s.admin,
+            &json!({"subject_id": sid, "session_ids": test_ids}),
+        )
+        .await;
+    assert_eq!(st, 201, "{ev}");
+
+    // A gateway replays a long walk at real time, over and over, while the browser looks.
+    let walk = load_session(
+        &data_file("snu_long_walks_30fps/walk_normal_left_135.bvh"),
+        &LoadOptions::with_noise(NoisePreset::Mems, 0),
+    )
+    .unwrap();
+    let gateway = s.token("gateway", &[sid]).await;
+    let url = format!("{}/api/v1/ws/gateway?token={gateway}", s.ws_base);
+    let replay = tokio::spawn(async move {
+        loop {
+            posetrack::client::replay_session(&url, sid, &walk, 1.0)
+                .await
+                .unwrap();
+        }
+    });
+    tokio::time::sleep(Duration::from_secs(2)).await;
+
+    let v = node(
+        "dashboard.mjs",
+        &[
+            ("BASE_URL", s.base.clone()),
+            ("TOKEN", s.admin.clone()),
+            ("SUBJECT_ID", sid.to_string()),
+            ("EVALUATION_ID", ev["id"].to_string()),
+        ],
+    )
+    .await;
+    println!("dashboard: {v}");
+    replay.abort();
+    for shot in ["signin.png", "live.png", "evaluation.png", "upload-error.png"] {
+        assert!(shot_dir().join(shot).is_file(), "{shot} saved");
+    }
+    s.stop().await;
+}
+
+/// 20 subjects streaming at 100 Hz each: the live view's frame rate and update latency, written
+/// to `target/browser/perf.json` (the README reports them).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dashboard_frame_rate_with_20_subjects_at_100_hz() {
+    let mut s = TestServer::start("browser-perf").await;
+    let files: Vec<PathBuf> = ["16_11", "16_13"]
+        .iter()
+        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
+        .collect();
+    let mut subjects = Vec::new();
+    for k in 0..20 {
+        let (_, subj) = s
+            .post(
+                "/api/v1/subjects",
+                &s.admin,
+                &json!({"name": format!("Runner {:02}", k + 1)}),
+            )
+            .await;
+        let sid = subj["id"].as_i64().unwrap();
+        let ids = upload(&s, sid, &files).await;
+        train(&s, sid, &ids).await;
+        subjects.push(sid);
+    }
+    let walk = load_session(
+        &data_file("snu_long_walks_30fps/walk_normal_style_1.bvh"),
+        &LoadOptions::with_noise(NoisePreset::Mems, 0),
+    )
+    .unwrap();
+    let duration_s = 10.0;
+    // 30 fps frames at 10/3 x real time: 100 samples a second per subject.
+    let speed = 100.0 / 30.0;
+    let mut tasks = Vec::new();
+    for (k, &sid) in subjects.iter().enumerate() {
+        let url = format!("{}/api/v1/ws/gateway?token={}", s.ws_base, s.admin);
+        let mut w = walk.clone();
+        // Spread the subjects over the floor.
+        for f in &mut w.frames {
+            if let Some(p) = f.position.as_mut() {
+                p[0] += 4.0 * (k % 5) as f64;
+                p[1] += 4.0 * (k / 5) as f64;
+            }
+        }
+        tasks.push(tokio::spawn(async move {
+            loop {
+                posetrack::client::replay_session(&url, sid, &w, speed)
+                    .await
+                    .unwrap();
+            }
+        }));
+    }
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let v = node(
+        "perf.mjs",
+        &[
+            ("BASE_URL", s.base.clone()),
+            ("TOKEN", s.admin.clone()),
+            ("DURATION_S", duration_s.to_string()),
+        ],
+    )
+    .await;
+    for t in tasks {
+        t.abort();
+    }
+    println!("perf: {v}");
+    assert!(v["subjects"].as_u64().unwrap() >= 20, "{v}");
+    let fps = v["fps"].as_f64().unwrap();
+    assert!(fps > 0.0, "{v}");
+    std::fs::write(
+        shot_dir().join("perf.json"),
+        serde_json::to_string_pretty(&v).unwrap(),
+    )
+    .unwrap();
+    s.stop().await;
+}
