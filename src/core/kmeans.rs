@@ -74,6 +74,16 @@ fn dist2(a: &[f64], b: &[f64]) -> f64 {
 
 /// Clusters the rows of `points` (n x d, row-major).
 pub fn kmeans(points: &[f64], d: usize, params: &KMeansParams) -> Result<KMeansFit, KMeansError> {
+    kmeans_with_progress(points, d, params, &mut |_| {})
+}
+
+/// [`kmeans`], reporting the fraction of restarts done (0 to 1) after each restart.
+pub fn kmeans_with_progress(
+    points: &[f64],
+    d: usize,
+    params: &KMeansParams,
+    progress: &mut dyn FnMut(f64),
+) -> Result<KMeansFit, KMeansError> {
     let n = points.len() / d.max(1);
     if params.k == 0 {
         return Err(KMeansError::ZeroClusters);
@@ -86,11 +96,13 @@ pub fn kmeans(points: &[f64], d: usize, params: &KMeansParams) -> Result<KMeansF
     }
     let mut rng = Rng::new(params.seed);
     let mut best: Option<KMeansFit> = None;
-    for _ in 0..params.restarts.max(1) {
+    let restarts = params.restarts.max(1);
+    for r in 0..restarts {
         let fit = lloyd(points, d, n, params, &mut rng);
         if best.as_ref().is_none_or(|b| fit.inertia < b.inertia) {
             best = Some(fit);
         }
+        progress((r + 1) as f64 / restarts as f64);
     }
     Ok(best.expect("at least one restart"))
 }

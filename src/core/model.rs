@@ -11,7 +11,7 @@
 //! are [`FitError`]s. The fitted [`TranslationModel`] is a versioned serde value.
 
 use super::features::{FeatureEncoding, FeatureError, FeatureSpec};
-use super::kmeans::{KMeansError, KMeansParams, kmeans};
+use super::kmeans::{KMeansError, KMeansParams, kmeans_with_progress};
 use super::lstsq;
 use super::math::rotate_z;
 use super::pca::{Pca, PcaError};
@@ -472,7 +472,8 @@ pub fn train_with_progress(
             pts.push(phi[(r, c)]);
         }
     }
-    let km = kmeans(
+    // Clustering takes most of the time: report each k-means restart (0.35 to 0.8).
+    let km = kmeans_with_progress(
         &pts,
         d,
         &KMeansParams {
@@ -482,6 +483,7 @@ pub fn train_with_progress(
             tol: 1e-12,
             seed: params.seed,
         },
+        &mut |f| progress(Stage::Clustering, 0.35 + 0.45 * f),
     )?;
     progress(Stage::Regression, 0.8);
     // Drop clusters that ended empty; remap labels.
@@ -628,5 +630,33 @@ mod tests {
         let e = train(&[&short], &TrainParams::default()).unwrap_err();
         assert!(matches!(e, FitError::Session { index: 0, .. }), "{e}");
         assert!(e.to_string().contains("too short to train on"));
+    }
+
+    /// Progress runs from 0 to 1 without going back, through the stages in order, with one
+    /// clustering report per k-means restart.
+    #[test]
+    fn progress_is_monotonic_and_reports_each_restart() {
+        let s = tiny_session(60);
+        let mut seen: Vec<(Stage, f64)> = Vec::new();
+        train_with_progress(
+            &[&s],
+            &TrainParams::default().clusters(ClusterCount::Fixed(3)),
+            &mut |st, f| seen.push((st, f)),
+        )
+        .unwrap();
+        assert_eq!(seen.first().unwrap().1, 0.0);
+        assert_eq!(seen.last().unwrap().1, 1.0);
+        assert!(seen.windows(2).all(|w| w[0].1 <= w[1].1), "{seen:?}");
+        let clustering = seen
+            .iter()
+            .filter(|(st, _)| *st == Stage::Clustering)
+            .count();
+        assert_eq!(clustering, 1 + TrainParams::default().kmeans_restarts);
+        let last_clustering = seen
+            .iter()
+            .rev()
+            .find(|(st, _)| *st == Stage::Clustering)
+            .unwrap();
+        assert!((last_clustering.1 - 0.8).abs() < 1e-12);
     }
 }
