@@ -61,7 +61,10 @@ async fn node(script: &str, env: &[(&str, String)]) -> Value {
         "{script} failed ({:?})\nstdout:\n{stdout}\nstderr:\n{stderr}",
         out.status
     );
-    let last = stdout.lines().rev().find(|l| l.trim_start().starts_with('{'));
+    let last = stdout
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'));
     let v: Value = serde_json::from_str(last.expect("a JSON result line")).unwrap();
     assert_eq!(v["ok"], json!(true), "{v}");
     v
@@ -107,7 +110,9 @@ async fn train(s: &TestServer, sid: i64, ids: &[i64]) {
         .await;
     assert_eq!(st, 202, "{job}");
     for _ in 0..1200 {
-        let (_, j) = s.get(&format!("/api/v1/jobs/{}", job["id"]), &s.admin).await;
+        let (_, j) = s
+            .get(&format!("/api/v1/jobs/{}", job["id"]), &s.admin)
+            .await;
         match j["status"].as_str().unwrap() {
             "done" => return,
             "failed" => panic!("training failed: {j}"),
@@ -169,7 +174,12 @@ async fn dashboard_in_a_real_browser() {
     .await;
     println!("dashboard: {v}");
     replay.abort();
-    for shot in ["signin.png", "live.png", "evaluation.png", "upload-error.png"] {
+    for shot in [
+        "signin.png",
+        "live.png",
+        "evaluation.png",
+        "upload-error.png",
+    ] {
         assert!(shot_dir().join(shot).is_file(), "{shot} saved");
     }
     s.stop().await;
