@@ -1032,6 +1032,62 @@ async fn the_binary_prints_one_admin_token_and_stops_on_sigterm() {
     }
 }
 
+/// Uploads, training jobs and evaluations at the same time on one database: every one succeeds
+/// (write transactions take the lock up front instead of failing with "database is locked").
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_uploads_and_training_all_succeed() {
+    let mut s = TestServer::start("concurrent").await;
+    let (sid, files) = trained_subject(&s, &["16_11", "16_13"]).await;
+    let s = std::sync::Arc::new(s);
+    let mut tasks = Vec::new();
+    for k in 0..6 {
+        let s = s.clone();
+        let files = files.clone();
+        tasks.push(tokio::spawn(async move {
+            if k % 2 == 0 {
+                let ids = upload_bvh(&s, &s.admin, sid, &files).await;
+                let (st, job) = s
+                    .post(
+                        &format!("/api/v1/subjects/{sid}/models"),
+                        &s.admin,
+                        &json!({"session_ids": ids}),
+                    )
+                    .await;
+                assert_eq!(st, 202, "{job}");
+                let job = wait_for_job(&s, &s.admin, job["id"].as_i64().unwrap()).await;
+                assert_eq!(job["status"], json!("done"), "{job}");
+            } else {
+                for _ in 0..3 {
+                    upload_bvh(&s, &s.admin, sid, &files).await;
+                    let (st, e) = s
+                        .post(
+                            "/api/v1/evaluations",
+                            &s.admin,
+                            &json!({"subject_id": sid, "session_ids": [1]}),
+                        )
+                        .await;
+                    assert_eq!(st, 201, "{e}");
+                }
+            }
+        }));
+    }
+    for t in tasks {
+        t.await.unwrap();
+    }
+    let (_, models) = s
+        .get(&format!("/api/v1/subjects/{sid}/models"), &s.admin)
+        .await;
+    let versions: Vec<i64> = models
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["version"].as_i64().unwrap())
+        .collect();
+    assert_eq!(versions, vec![1, 2, 3, 4], "versions are consecutive");
+    let mut s = std::sync::Arc::try_unwrap(s).ok().expect("tasks done");
+    s.stop().await;
+}
+
 async fn send_raw(ws: &mut Ws, t: &str) {
     use futures_util::SinkExt;
     ws.send(tokio_tungstenite::tungstenite::Message::Text(

@@ -233,6 +233,14 @@ impl Store {
         Ok(Store { pool })
     }
 
+    /// A write transaction. `BEGIN IMMEDIATE` takes the write lock up front (waiting up to the busy
+    /// timeout): a deferred transaction that reads first and then writes fails at once with
+    /// "database is locked" when another connection wrote in between (seen with uploads racing
+    /// a training job's model insert).
+    async fn write_tx(&self) -> Result<sqlx::Transaction<'static, sqlx::Sqlite>> {
+        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    }
+
     /// Closes the pool (after the last write).
     pub async fn close(&self) {
         self.pool.close().await;
@@ -267,7 +275,7 @@ impl Store {
         subjects: &[i64],
         label: Option<&str>,
     ) -> Result<i64> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         let id =
             sqlx::query("INSERT INTO tokens (hash, role, label, created_at) VALUES (?, ?, ?, ?)")
                 .bind(hash)
@@ -410,7 +418,7 @@ impl Store {
 
     /// Deletes a subject and everything of it. With models and without `force`: a conflict.
     pub async fn delete_subject(&self, id: i64, force: bool) -> Result<()> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM subjects WHERE id = ?")
             .bind(id)
             .fetch_optional(&mut *tx)
@@ -468,7 +476,7 @@ impl Store {
         subject_id: i64,
         sessions: &[NewSession],
     ) -> Result<Vec<SessionRow>> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM subjects WHERE id = ?")
             .bind(subject_id)
             .fetch_optional(&mut *tx)
@@ -545,7 +553,7 @@ impl Store {
 
     /// Deletes a session unless a model was trained on it.
     pub async fn delete_session(&self, subject_id: i64, id: i64) -> Result<()> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         self.session(subject_id, id).await?;
         let versions: Vec<i64> = sqlx::query_scalar(
             "SELECT m.version FROM model_sessions ms JOIN models m ON m.id = ms.model_id \
@@ -609,7 +617,7 @@ impl Store {
         session_ids: &[i64],
         job_id: Option<i64>,
     ) -> Result<ModelRow> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         let next: i64 = sqlx::query_scalar(
             "SELECT COALESCE(MAX(version), 0) + 1 FROM models WHERE subject_id = ?",
         )
@@ -897,7 +905,7 @@ impl Store {
         if rows.is_empty() {
             return Ok(());
         }
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         // Multi-row statements of up to 64 rows (10 parameters each, under SQLite's limit).
         for chunk in rows.chunks(64) {
             let mut sql = String::from(

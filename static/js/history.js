@@ -1,0 +1,330 @@
+// History and replay (#/history): a subject's stored estimates over a sample-time range, drawn on
+// the same floor plan as the live view and replayed with a time slider, play/pause and speed, the
+// view following the marker.
+
+import { api } from './api.js';
+import { FloorView } from './floor.js';
+import { el, num, duration, subjectColour, say } from './util.js';
+import {
+  loadSubjects,
+  fillSubjectSelect,
+  setCurrentSubject,
+  onSubjects,
+  subjectById,
+} from './subjects.js';
+
+const MAX_POINTS = 5000;
+const STREAM_GAP_S = 0.5; // replay time between two streams
+
+let initialised = false;
+let active = false;
+let view;
+const $ = {};
+
+let track = null; // {xs, ys, hs, ts, T, streams, points, subjectId, total}
+let replayT = 0; // replay time, seconds from the start of the loaded track
+let playing = false;
+let lastTick = 0;
+let rafId = 0;
+let drawQueued = false;
+
+function requestDraw() {
+  if (drawQueued || !active) return;
+  drawQueued = true;
+  rafId = requestAnimationFrame(tick);
+}
+
+/** The replay timeline: sample-time steps inside a stream, a short pause between streams. */
+function timeline(points) {
+  const n = points.length;
+  const xs = new Float64Array(n);
+  const ys = new Float64Array(n);
+  const hs = new Float64Array(n);
+  const ts = new Float64Array(n);
+  const T = new Float64Array(n);
+  for (let i = 0; i < n; i++) {
+    const p = points[i];
+    xs[i] = p.x;
+    ys[i] = p.y;
+    hs[i] = p.heading;
+    ts[i] = p.t;
+    if (i > 0) {
+      const same = p.stream_id === points[i - 1].stream_id;
+      const dt = p.t - points[i - 1].t;
+      T[i] = T[i - 1] + (same && dt > 0 ? dt : STREAM_GAP_S);
+    }
+  }
+  // Plain arrays with NaN between streams, for drawing.
+  const px = [];
+  const py = [];
+  for (let i = 0; i < n; i++) {
+    if (i > 0 && points[i].stream_id !== points[i - 1].stream_id) {
+      px.push(NaN);
+      py.push(NaN);
+    }
+    px.push(xs[i]);
+    py.push(ys[i]);
+  }
+  return { xs, ys, hs, ts, T, px, py };
+}
+
+/** The index i with T[i] <= t < T[i+1]. */
+function indexAt(T, t) {
+  let lo = 0;
+  let hi = T.length - 1;
+  if (t <= T[0]) return 0;
+  if (t >= T[hi]) return hi;
+  while (hi - lo > 1) {
+    const mid = (lo + hi) >> 1;
+    if (T[mid] <= t) lo = mid;
+    else hi = mid;
+  }
+  return lo;
+}
+
+function angleLerp(a, b, f) {
+  let d = b - a;
+  while (d > Math.PI) d -= 2 * Math.PI;
+  while (d < -Math.PI) d += 2 * Math.PI;
+  return a + d * f;
+}
+
+/** The interpolated state at replay time t. */
+function stateAt(t) {
+  const { T, xs, ys, hs, ts } = track.tl;
+  const i = indexAt(T, t);
+  const j = Math.min(i + 1, T.length - 1);
+  const sameStream = track.points[i].stream_id === track.points[j].stream_id;
+  const f = j > i && sameStream && T[j] > T[i] ? Math.min(1, Math.max(0, (t - T[i]) / (T[j] - T[i]))) : 0;
+  return {
+    i,
+    x: xs[i] + (xs[j] - xs[i]) * f,
+    y: ys[i] + (ys[j] - ys[i]) * f,
+    heading: angleLerp(hs[i], hs[j], f),
+    t: ts[i] + (ts[j] - ts[i]) * f,
+    point: track.points[i],
+  };
+}
+
+function draw() {
+  if (!view.begin()) return;
+  if (!track || !track.points.length) {
+    view.note(track ? 'No estimates in this range.' : 'Choose a subject and load its track.');
+    view.end();
+    return;
+  }
+  const colour = subjectColour(track.subjectId);
+  const { px, py } = track.tl;
+  view.polyline(px, py, 0, px.length, { colour: '#94a3b8', width: 1.5, alpha: 0.9 });
+  const s = stateAt(replayT);
+  // The part already replayed: the indices up to s.i in the NaN-broken arrays.
+  const k = track.drawIndex[s.i] + 1;
+  view.polyline(px, py, 0, k, { colour, width: 2.5, alpha: 1 });
+  if (k > 0) view.polyline([px[k - 1], s.x], [py[k - 1], s.y], 0, 2, { colour, width: 2.5 });
+  const n = track.points.length;
+  view.spot(track.tl.xs[0], track.tl.ys[0], '#16a34a', 'start');
+  view.spot(track.tl.xs[n - 1], track.tl.ys[n - 1], '#dc2626', 'end');
+  const subject = subjectById(track.subjectId);
+  view.marker(s.x, s.y, s.heading, colour, subject ? subject.name : `subject ${track.subjectId}`, {
+    highlight: $.follow.checked,
+  });
+  view.end();
+}
+
+function updateReadout() {
+  if (!track || !track.points.length) {
+    $.time.textContent = '';
+    return;
+  }
+  const s = stateAt(replayT);
+  const end = track.tl.T[track.tl.T.length - 1];
+  $.time.textContent =
+    `t = ${num(s.t, 2)} s · x ${num(s.x, 2)} m, y ${num(s.y, 2)} m · ` +
+    `replay ${duration(replayT)} / ${duration(end)} · stream ${s.point.stream_id.slice(0, 8)}…, seq ${s.point.seq}`;
+  if (document.activeElement !== $.slider) $.slider.value = String(replayT);
+}
+
+function tick(now) {
+  drawQueued = false;
+  if (!active) return;
+  if (playing && track && track.points.length) {
+    const end = track.tl.T[track.tl.T.length - 1];
+    const dt = Math.min(0.25, (now - lastTick) / 1000);
+    lastTick = now;
+    replayT = Math.min(end, replayT + dt * Number($.speed.value || 1));
+    if (replayT >= end) setPlaying(false);
+  }
+  if (track && track.points.length && $.follow.checked) {
+    const s = stateAt(replayT);
+    view.centreOn(s.x, s.y);
+  }
+  draw();
+  updateReadout();
+  if (playing) requestDraw();
+}
+
+function setPlaying(on) {
+  playing = on && !!track && track.points.length > 1;
+  $.play.textContent = playing ? 'Pause' : 'Play';
+  $.play.setAttribute('aria-pressed', String(playing));
+  if (playing) {
+    const end = track.tl.T[track.tl.T.length - 1];
+    if (replayT >= end) replayT = 0;
+    lastTick = performance.now();
+    requestDraw();
+  }
+}
+
+async function load() {
+  const id = Number($.subject.value);
+  if (!id) return;
+  setCurrentSubject(id);
+  setPlaying(false);
+  say($.error, '');
+  const from = $.from.value.trim();
+  const to = $.to.value.trim();
+  const query = { max_points: MAX_POINTS, from, to, stream_id: $.stream.value };
+  $.load.disabled = true;
+  say($.info, 'Loading…');
+  try {
+    const res = await api(`/subjects/${id}/track`, { query });
+    const points = res.points || [];
+    const tl = timeline(points);
+    // Index of each point in the NaN-broken drawing arrays.
+    const drawIndex = new Int32Array(points.length);
+    let k = 0;
+    for (let i = 0; i < points.length; i++) {
+      if (i > 0 && points[i].stream_id !== points[i - 1].stream_id) k++;
+      drawIndex[i] = k++;
+    }
+    track = { subjectId: id, points, tl, drawIndex, total: res.total };
+    fillStreams(points);
+    replayT = 0;
+    const end = points.length ? tl.T[tl.T.length - 1] : 0;
+    $.slider.max = String(end);
+    $.slider.value = '0';
+    $.slider.disabled = points.length < 2;
+    $.play.disabled = points.length < 2;
+    if (points.length) {
+      let minX = Infinity;
+      let maxX = -Infinity;
+      let minY = Infinity;
+      let maxY = -Infinity;
+      for (const p of points) {
+        minX = Math.min(minX, p.x);
+        maxX = Math.max(maxX, p.x);
+        minY = Math.min(minY, p.y);
+        maxY = Math.max(maxY, p.y);
+      }
+      view.fit(minX, maxX, minY, maxY, { minSpan: 4 });
+      const streams = new Set(points.map((p) => p.stream_id)).size;
+      say(
+        $.info,
+        `${points.length} points` +
+          (res.total > points.length ? ` (of ${res.total}, evenly thinned)` : '') +
+          ` · sample time ${num(points[0].t, 2)} to ${num(points[points.length - 1].t, 2)} s · ` +
+          `${streams} stream${streams === 1 ? '' : 's'}`,
+      );
+    } else {
+      say($.info, 'No estimates in this range.');
+    }
+  } catch (err) {
+    track = null;
+    say($.info, '');
+    say($.error, err.message, 'error');
+  } finally {
+    $.load.disabled = false;
+    requestDraw();
+  }
+}
+
+function fillStreams(points) {
+  const chosen = $.stream.value;
+  if (chosen) return; // a filtered load: keep the list as it was
+  const seen = new Map();
+  for (const p of points) {
+    const s = seen.get(p.stream_id);
+    if (s) {
+      s.n++;
+      s.last = p.t;
+    } else seen.set(p.stream_id, { n: 1, first: p.t, last: p.t });
+  }
+  const opts = [el('option', { value: '' }, 'all streams')];
+  for (const [id, s] of seen) {
+    opts.push(el('option', { value: id }, `${id.slice(0, 8)}… (t ${num(s.first, 1)}–${num(s.last, 1)} s)`));
+  }
+  $.stream.replaceChildren(...opts);
+}
+
+function init() {
+  for (const [k, id] of Object.entries({
+    form: 'history-form',
+    subject: 'history-subject',
+    from: 'history-from',
+    to: 'history-to',
+    stream: 'history-stream',
+    load: 'history-load',
+    canvas: 'history-canvas',
+    slider: 'replay-slider',
+    play: 'replay-play',
+    speed: 'replay-speed',
+    follow: 'replay-follow',
+    time: 'replay-time',
+    info: 'history-info',
+    error: 'history-error',
+  })) {
+    $[k] = document.getElementById(id);
+  }
+  view = new FloorView($.canvas, {
+    onChange: requestDraw,
+    onUserPan: () => {
+      $.follow.checked = false;
+    },
+  });
+  $.form.addEventListener('submit', (e) => {
+    e.preventDefault();
+    load();
+  });
+  $.subject.addEventListener('change', () => {
+    $.stream.replaceChildren(el('option', { value: '' }, 'all streams'));
+    load();
+  });
+  $.stream.addEventListener('change', load);
+  $.play.addEventListener('click', () => setPlaying(!playing));
+  $.slider.addEventListener('input', () => {
+    replayT = Number($.slider.value);
+    lastTick = performance.now();
+    requestDraw();
+  });
+  $.follow.addEventListener('change', requestDraw);
+  $.speed.addEventListener('change', () => {
+    lastTick = performance.now();
+  });
+  document.getElementById('history-zoom-in').addEventListener('click', () => view.zoomAt(1.5));
+  document.getElementById('history-zoom-out').addEventListener('click', () => view.zoomAt(1 / 1.5));
+  onSubjects(() => {
+    if (active) fillSubjectSelect($.subject, $.subject.value || undefined);
+  });
+  initialised = true;
+}
+
+export async function enter() {
+  if (!initialised) init();
+  const first = !active && !track;
+  active = true;
+  requestDraw();
+  try {
+    await loadSubjects();
+  } catch {
+    return;
+  }
+  fillSubjectSelect($.subject, track ? track.subjectId : undefined);
+  if (first && $.subject.value) load();
+}
+
+export function leave() {
+  active = false;
+  setPlaying(false);
+  cancelAnimationFrame(rafId);
+  drawQueued = false;
+}

@@ -1,0 +1,479 @@
+// The live view (#/live): the operator WebSocket feeds the latest estimate of every subject; the
+// floor plan is drawn once per animation frame (never once per message) with a fading trail and a
+// heading arrow per subject; the side list shows state, speed and model, and follows a subject on
+// click. The socket reconnects with backoff while the view is open.
+
+import { api, wsUrl, getToken } from './api.js';
+import { FloorView, Trail } from './floor.js';
+import { el, num, clock, subjectColour } from './util.js';
+import { loadSubjects, cachedSubjects, subjectById, onSubjects } from './subjects.js';
+import { probe } from './probe.js';
+
+const IDLE_MS = 2000; // no estimate for longer than this: idle
+const LATENCY_KEEP = 2000; // latencies kept for the percentiles
+const FPS_WINDOW_MS = 2000;
+const SPEED_WINDOW_S = 1.0; // speed over the last second of sample time
+const LIST_EVERY_MS = 250; // the side list's text is refreshed at 4 Hz
+
+const stats = probe.stats;
+const markers = probe.markers;
+
+let initialised = false;
+let active = false;
+let view = null;
+let canvas = null;
+let listNode = null;
+let statusNode = null;
+let statsNode = null;
+let countNode = null;
+let followNode = null;
+
+/** id -> the subject's live state (latest estimate, trail, recent points for the speed). */
+const tracks = new Map();
+let following = null;
+let fitted = false;
+let dirty = true;
+let listStale = true;
+let rafId = 0;
+
+let ws = null;
+let attempt = 0;
+let retryTimer = 0;
+let lagged = 0;
+let missed = 0;
+
+// Arrival times (performance.now()) of messages not yet drawn, and the latencies measured.
+let pending = [];
+const latencies = new Float64Array(LATENCY_KEEP);
+let latencyCount = 0;
+let latencyNext = 0;
+const frameTimes = [];
+let lastList = 0;
+let lastPercentiles = 0;
+let rateMark = { t: performance.now(), messages: 0, rate: 0 };
+let subjectsAsked = 0;
+
+function trackFor(id) {
+  let tr = tracks.get(id);
+  if (!tr) {
+    tr = {
+      id,
+      x: 0,
+      y: 0,
+      z: 0,
+      heading: 0,
+      t: 0,
+      seq: null,
+      stream: null,
+      model: null,
+      cluster: null,
+      gap: false,
+      lastWall: 0,
+      streamed: false,
+      trail: new Trail({ maxPoints: 900, minStep: 0.03, minDt: 0.25 }),
+      recent: [],
+      changed: true,
+      colour: subjectColour(id),
+    };
+    tracks.set(id, tr);
+    listStale = true;
+    if (!subjectById(id) && performance.now() - subjectsAsked > 5000) {
+      subjectsAsked = performance.now();
+      loadSubjects(true).catch(() => {});
+    }
+  }
+  return tr;
+}
+
+/** Applies one estimate (or snapshot position) to its subject. */
+function apply(p, fromSnapshot) {
+  const id = Number(p.subject_id);
+  const tr = trackFor(id);
+  if (tr.stream === p.stream_id && tr.seq !== null && p.seq <= tr.seq) return; // already have it
+  if (tr.stream !== null && tr.stream !== p.stream_id) {
+    tr.trail.break();
+    tr.recent.length = 0;
+  }
+  tr.x = p.x;
+  tr.y = p.y;
+  tr.z = p.z;
+  tr.heading = p.heading;
+  tr.t = p.t;
+  tr.seq = p.seq;
+  tr.stream = p.stream_id;
+  tr.model = p.model_version;
+  tr.cluster = p.cluster;
+  tr.gap = !!p.gap;
+  tr.changed = true;
+  if (fromSnapshot) {
+    tr.lastWall = tr.lastWall || Date.now();
+  } else {
+    tr.lastWall = Date.now();
+    tr.streamed = true;
+  }
+  tr.trail.add(p.x, p.y, p.t);
+  const r = tr.recent;
+  r.push(p.t, p.x, p.y);
+  while (r.length > 6 && r[0] < p.t - SPEED_WINDOW_S) r.splice(0, 3);
+
+  const m = markers[id] || (markers[id] = {});
+  m.x = p.x;
+  m.y = p.y;
+  m.z = p.z;
+  m.heading = p.heading;
+  m.t = p.t;
+  m.seq = p.seq;
+}
+
+function speedOf(tr) {
+  const r = tr.recent;
+  const n = r.length;
+  if (n < 6) return null;
+  const dt = r[n - 3] - r[0];
+  if (!(dt > 0)) return null;
+  return Math.hypot(r[n - 2] - r[1], r[n - 1] - r[2]) / dt;
+}
+
+function onMessage(ev) {
+  const arrived = performance.now();
+  stats.messages++;
+  let m;
+  try {
+    m = JSON.parse(ev.data);
+  } catch {
+    return;
+  }
+  switch (m.type) {
+    case 'estimate':
+      apply(m, false);
+      break;
+    case 'snapshot':
+      for (const p of m.positions || []) apply(p, true);
+      break;
+    case 'lagged':
+      // The service skipped `missed` estimates; the newest of each subject follows.
+      lagged++;
+      missed += Number(m.missed) || 0;
+      stats.lagged = lagged;
+      stats.missed = missed;
+      break;
+    case 'error':
+      console.warn('live socket:', m.message);
+      break;
+    default:
+      break;
+  }
+  if (pending.length < 20000) pending.push(arrived);
+  dirty = true;
+}
+
+function setStatus(text, kind = '') {
+  if (!statusNode) return;
+  statusNode.textContent = text;
+  statusNode.dataset.kind = kind;
+}
+
+function connect() {
+  clearTimeout(retryTimer);
+  if (!active || !getToken() || ws) return;
+  setStatus(attempt ? 'reconnecting…' : 'connecting…', 'warn');
+  const sock = new WebSocket(wsUrl('/ws/live'));
+  ws = sock;
+  let opened = false;
+  sock.onopen = () => {
+    opened = true;
+    attempt = 0;
+    for (const tr of tracks.values()) tr.trail.break();
+    setStatus('live', 'ok');
+  };
+  sock.onmessage = onMessage;
+  sock.onerror = () => {};
+  sock.onclose = (ev) => {
+    if (ws !== sock) return;
+    ws = null;
+    if (!active) return;
+    if (!opened) {
+      // The upgrade was refused: a 401 or 403 shows the sign-in or the permission message.
+      api('/subjects').catch(() => {});
+    }
+    const delay = Math.min(10000, 500 * 2 ** Math.min(attempt, 5)) * (0.8 + 0.4 * Math.random());
+    attempt++;
+    const why = ev.code === 1001 ? 'the service is stopping' : `closed${ev.code ? ` (${ev.code})` : ''}`;
+    setStatus(`disconnected: ${why}; retrying in ${(delay / 1000).toFixed(1)} s`, 'warn');
+    retryTimer = setTimeout(connect, delay);
+  };
+}
+
+function disconnect() {
+  clearTimeout(retryTimer);
+  if (ws) {
+    const sock = ws;
+    ws = null;
+    sock.onclose = null;
+    sock.onmessage = null;
+    sock.close(1000);
+  }
+}
+
+function nameOf(id) {
+  const s = subjectById(id);
+  return s ? s.name : `subject ${id}`;
+}
+
+function isIdle(tr, now) {
+  return now - tr.lastWall > IDLE_MS || !tr.streamed;
+}
+
+function fitAll() {
+  if (!tracks.size) return;
+  let minX = Infinity;
+  let maxX = -Infinity;
+  let minY = Infinity;
+  let maxY = -Infinity;
+  for (const tr of tracks.values()) {
+    minX = Math.min(minX, tr.x);
+    maxX = Math.max(maxX, tr.x);
+    minY = Math.min(minY, tr.y);
+    maxY = Math.max(maxY, tr.y);
+  }
+  view.fit(minX, maxX, minY, maxY, { minSpan: 8 });
+  fitted = true;
+}
+
+function follow(id) {
+  following = following === id ? null : id;
+  const tr = following !== null ? tracks.get(following) : null;
+  if (tr) view.centreOn(tr.x, tr.y);
+  listStale = true;
+  dirty = true;
+  updateFollowNote();
+}
+
+function updateFollowNote() {
+  if (!followNode) return;
+  followNode.hidden = following === null;
+  if (following !== null) followNode.querySelector('.who').textContent = nameOf(following);
+}
+
+function buildList() {
+  const ids = new Set(cachedSubjects().map((s) => s.id));
+  for (const id of tracks.keys()) ids.add(id);
+  const sorted = [...ids].sort((a, b) => a - b);
+  const items = sorted.map((id) => {
+    const li = el(
+      'li',
+      { dataset: { subjectId: id }, tabindex: 0, title: 'Click to follow' },
+      el('span', { class: 'swatch', style: `background:${subjectColour(id)}` }),
+      el(
+        'div',
+        { class: 'subject-main' },
+        el('div', { class: 'subject-name' }, nameOf(id), el('span', { class: 'muted' }, ` #${id}`)),
+        el('div', { class: 'subject-state' }),
+      ),
+      el(
+        'div',
+        { class: 'subject-side' },
+        el('div', { class: 'subject-speed' }),
+        el('div', { class: 'subject-model muted' }),
+      ),
+    );
+    li.addEventListener('click', () => follow(id));
+    li.addEventListener('keydown', (e) => {
+      if (e.key === 'Enter' || e.key === ' ') {
+        e.preventDefault();
+        follow(id);
+      }
+    });
+    const tr = tracks.get(id);
+    if (tr) tr.changed = true;
+    return li;
+  });
+  if (!items.length) items.push(el('li', { class: 'empty' }, 'No subjects yet.'));
+  listNode.replaceChildren(...items);
+  listStale = false;
+  lastList = 0;
+}
+
+function setText(node, text) {
+  if (node.textContent !== text) node.textContent = text;
+}
+
+function updateListText(now) {
+  let streaming = 0;
+  for (const li of listNode.children) {
+    const id = Number(li.dataset.subjectId);
+    if (!id) continue;
+    const tr = tracks.get(id);
+    const state = li.querySelector('.subject-state');
+    const speed = li.querySelector('.subject-speed');
+    const model = li.querySelector('.subject-model');
+    const s = subjectById(id);
+    li.classList.toggle('following', following === id);
+    if (!tr) {
+      setText(state, 'no position yet');
+      setText(speed, '');
+      const v = s && s.active_model_version;
+      setText(model, v ? `model v${v}` : 'no model');
+      li.classList.remove('streaming');
+      li.classList.add('idle');
+      continue;
+    }
+    const idle = isIdle(tr, now);
+    if (!idle) streaming++;
+    li.classList.toggle('streaming', !idle);
+    li.classList.toggle('idle', idle);
+    // A position known only from the snapshot: its stream was already quiet when we connected.
+    const idleText = tr.streamed ? `idle since ${clock(tr.lastWall)}` : `idle since before ${clock(tr.lastWall)}`;
+    setText(state, idle ? idleText : tr.gap ? 'streaming (gap)' : 'streaming');
+    const v = idle ? null : speedOf(tr);
+    setText(speed, v === null ? '—' : `${num(v, 2)} m/s`);
+    setText(model, tr.model ? `model v${tr.model}` : '');
+  }
+  if (countNode) {
+    setText(countNode, `${streaming} streaming · ${tracks.size} with positions`);
+  }
+}
+
+function percentiles() {
+  const n = latencyCount;
+  if (!n) return;
+  const sorted = Array.from(latencies.subarray(0, n)).sort((a, b) => a - b);
+  const at = (q) => sorted[Math.min(n - 1, Math.max(0, Math.ceil(q * n) - 1))];
+  stats.latencyP50Ms = at(0.5);
+  stats.latencyP95Ms = at(0.95);
+}
+
+function draw() {
+  if (!view.begin()) return false;
+  const wall = Date.now();
+  for (const tr of tracks.values()) {
+    view.trail(tr.trail, tr.colour, { headX: tr.x, headY: tr.y });
+  }
+  for (const tr of tracks.values()) {
+    if (tr.id === following) continue;
+    view.marker(tr.x, tr.y, tr.heading, tr.colour, nameOf(tr.id), { alpha: isIdle(tr, wall) ? 0.55 : 1 });
+  }
+  const f = following !== null ? tracks.get(following) : null;
+  if (f) view.marker(f.x, f.y, f.heading, f.colour, nameOf(f.id), { highlight: true });
+  if (!tracks.size) view.note('No positions yet: they appear here as soon as a gateway streams.');
+  view.end();
+  // Full-precision positions on the list items.
+  for (const tr of tracks.values()) {
+    if (!tr.changed) continue;
+    tr.changed = false;
+    const li = listNode.querySelector(`li[data-subject-id="${tr.id}"]`);
+    if (li) {
+      li.dataset.x = String(tr.x);
+      li.dataset.y = String(tr.y);
+    } else {
+      listStale = true;
+      tr.changed = true;
+    }
+  }
+  return true;
+}
+
+function frame() {
+  rafId = requestAnimationFrame(frame);
+  const start = performance.now();
+  if (listStale) buildList();
+  if (following !== null) {
+    const tr = tracks.get(following);
+    if (tr) view.centreOn(tr.x, tr.y);
+  }
+  if (!fitted && tracks.size && following === null) fitAll();
+  let drew = false;
+  if (dirty || view.dirty) {
+    const t0 = performance.now();
+    drew = draw();
+    dirty = false;
+    // Time spent drawing one frame (a moving average), for diagnosis.
+    stats.drawMs = stats.drawMs === undefined ? performance.now() - t0 : 0.9 * stats.drawMs + 0.1 * (performance.now() - t0);
+  }
+  if (start - lastList >= LIST_EVERY_MS) {
+    lastList = start;
+    updateListText(Date.now());
+  }
+  const end = performance.now();
+  if (drew) {
+    for (const a of pending) {
+      latencies[latencyNext] = end - a;
+      latencyNext = (latencyNext + 1) % LATENCY_KEEP;
+      if (latencyCount < LATENCY_KEEP) latencyCount++;
+    }
+    pending = [];
+    stats.frames++;
+    frameTimes.push(end);
+  }
+  while (frameTimes.length && frameTimes[0] < end - FPS_WINDOW_MS) frameTimes.shift();
+  stats.fps = frameTimes.length / (FPS_WINDOW_MS / 1000);
+  if (end - lastPercentiles >= 250) {
+    lastPercentiles = end;
+    percentiles();
+    const dt = (end - rateMark.t) / 1000;
+    if (dt >= 1) {
+      rateMark = { t: end, messages: stats.messages, rate: (stats.messages - rateMark.messages) / dt };
+    }
+    stats.messagesPerSecond = rateMark.rate;
+    if (statsNode) {
+      const p50 = stats.latencyP50Ms === null ? '—' : num(stats.latencyP50Ms, 1);
+      const p95 = stats.latencyP95Ms === null ? '—' : num(stats.latencyP95Ms, 1);
+      setText(
+        statsNode,
+        `${Math.round(stats.fps)} fps · latency p50 ${p50} ms, p95 ${p95} ms · ${Math.round(rateMark.rate)} msg/s` +
+          (missed ? ` · ${missed} skipped` : ''),
+      );
+    }
+  }
+}
+
+function init() {
+  canvas = document.getElementById('floor');
+  listNode = document.getElementById('subject-list');
+  statusNode = document.getElementById('live-status');
+  statsNode = document.getElementById('live-stats');
+  countNode = document.getElementById('live-count');
+  followNode = document.getElementById('live-following');
+  view = new FloorView(canvas, {
+    onChange: () => {
+      dirty = true;
+    },
+    onUserPan: () => {
+      if (following !== null) follow(following);
+    },
+  });
+  document.getElementById('live-fit').addEventListener('click', () => {
+    if (following !== null) follow(following);
+    fitAll();
+  });
+  document.getElementById('live-zoom-in').addEventListener('click', () => view.zoomAt(1.5));
+  document.getElementById('live-zoom-out').addEventListener('click', () => view.zoomAt(1 / 1.5));
+  document.getElementById('live-unfollow').addEventListener('click', () => {
+    if (following !== null) follow(following);
+  });
+  onSubjects(() => {
+    listStale = true;
+  });
+  initialised = true;
+}
+
+export function enter() {
+  if (!initialised) init();
+  if (active) return;
+  active = true;
+  dirty = true;
+  listStale = true;
+  loadSubjects().catch(() => {});
+  updateFollowNote();
+  connect();
+  cancelAnimationFrame(rafId);
+  rafId = requestAnimationFrame(frame);
+}
+
+export function leave() {
+  active = false;
+  disconnect();
+  cancelAnimationFrame(rafId);
+  pending = [];
+  setStatus('paused', '');
+}

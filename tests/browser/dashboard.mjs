@@ -1,0 +1,348 @@
+// The dashboard in a real browser (Debian's Chromium through playwright-core; never a download).
+//
+// Environment:
+//   BASE_URL       the service, e.g. http://127.0.0.1:8080
+//   TOKEN          an admin token
+//   SUBJECT_ID     a subject whose gateway streams a real trial right now, at about real time,
+//                  for at least ~20 s more
+//   EVALUATION_ID  a finished evaluation of that subject
+//   SHOT_DIR       where the screenshots go (default: the current directory)
+//   CHROMIUM       the browser (default /usr/bin/chromium)
+//
+// Checks, stopping at the first failure (exit code 1, a message on stderr):
+//   a. with no token the page asks to sign in; a wrong token is "not valid"      signin.png
+//   b. signed in, the live marker of SUBJECT_ID moves and matches GET .../position
+//      (same seq) within 1 cm; following it works                                  live.png
+//   c. #/evaluations/EVALUATION_ID: one table row per session, the error plot has
+//      2 series with points, the trajectory plot 3                                 evaluation.png
+//   d. an invalid session upload shows the server's own error message            upload-error.png
+//   e. no request of the page leaves BASE_URL's origin
+// and prints one JSON line {"ok": true, ...}.
+
+import { chromium } from 'playwright-core';
+import fs from 'node:fs';
+import os from 'node:os';
+import path from 'node:path';
+
+class Failure extends Error {}
+
+function fail(msg) {
+  throw new Failure(msg);
+}
+
+function env(name, fallback) {
+  const v = process.env[name];
+  if (v === undefined || v === '') {
+    if (fallback === undefined) fail(`the environment variable ${name} is required`);
+    return fallback;
+  }
+  return v;
+}
+
+const WAIT_MS = 15000;
+
+async function apiCall(base, token, route, init = {}) {
+  const res = await fetch(`${base}/api/v1${route}`, {
+    ...init,
+    headers: { Authorization: `Bearer ${token}`, ...(init.headers || {}) },
+  });
+  const text = await res.text();
+  let body = text;
+  try {
+    body = JSON.parse(text);
+  } catch {
+    // not JSON
+  }
+  return { status: res.status, body };
+}
+
+/** Waits for `fn(arg)` in the page to be truthy; fails with `what` on timeout. */
+async function waitFor(page, what, fn, arg, timeout = WAIT_MS) {
+  try {
+    return await (await page.waitForFunction(fn, arg, { timeout, polling: 100 })).jsonValue();
+  } catch (err) {
+    if (err && err.name === 'TimeoutError') fail(`${what} (waited ${timeout / 1000} s)`);
+    throw err;
+  }
+}
+
+async function text(page, selector) {
+  return (await page.locator(selector).textContent()) || '';
+}
+
+async function main(state) {
+  const base = env('BASE_URL').replace(/\/+$/, '');
+  const token = env('TOKEN');
+  const subjectId = String(Number(env('SUBJECT_ID')));
+  const evaluationId = String(Number(env('EVALUATION_ID')));
+  const shotDir = env('SHOT_DIR', '.');
+  fs.mkdirSync(shotDir, { recursive: true });
+  state.shotDir = shotDir;
+  const shot = (name) => path.join(shotDir, name);
+  const executablePath = process.env.CHROMIUM || '/usr/bin/chromium';
+  if (!fs.existsSync(executablePath)) fail(`no Chromium at ${executablePath} (set CHROMIUM)`);
+
+  const browser = await chromium.launch({
+    executablePath,
+    args: [
+      '--headless',
+      '--no-sandbox',
+      '--disable-gpu',
+      '--disable-background-networking',
+      '--disable-component-update',
+      '--disable-sync',
+      '--no-first-run',
+    ],
+  });
+  state.browser = browser;
+  const context = await browser.newContext({ viewport: { width: 1440, height: 900 } });
+
+  // e. The network log, over the whole run.
+  const origin = new URL(base).origin;
+  const wsOrigin = origin.replace(/^http/, 'ws');
+  const requests = [];
+  const foreign = [];
+  const note = (kind, url, allowed) => {
+    if (url.startsWith('data:') || url.startsWith('blob:')) return;
+    requests.push(url);
+    let o = null;
+    try {
+      o = new URL(url).origin;
+    } catch {
+      // unparsable: foreign
+    }
+    if (!allowed.includes(o)) foreign.push(`${kind} ${url}`);
+  };
+  context.on('request', (r) => note('request', r.url(), [origin]));
+  const page = await context.newPage();
+  state.page = page;
+  page.on('websocket', (ws) => note('websocket', ws.url(), [wsOrigin, origin]));
+  const pageErrors = [];
+  page.on('pageerror', (e) => pageErrors.push(e.message));
+
+  // a. No token: the sign-in; a wrong token: "not valid".
+  await page.goto(`${base}/`);
+  const noToken = await page.evaluate(() => localStorage.getItem('posetrack.token'));
+  if (noToken) fail('a fresh browser context already has a token in localStorage');
+  await waitFor(
+    page,
+    '#auth-message does not say "Sign in" when no token is stored',
+    () => {
+      const m = document.getElementById('auth-message');
+      return m && !m.hidden && m.textContent.includes('Sign in');
+    },
+  );
+  if (!(await page.locator('#signin').isVisible())) fail('#signin is not shown without a token');
+  await page.screenshot({ path: shot('signin.png') });
+
+  await page.fill('#token-input', 'pt_this_token_does_not_exist_0000');
+  await page.click('#signin-button');
+  await waitFor(page, 'a wrong token does not give a "not valid" message in #auth-message', () => {
+    const m = document.getElementById('auth-message');
+    return m && !m.hidden && m.textContent.includes('not valid');
+  });
+  if (!(await page.locator('#signin').isVisible())) fail('#signin is not shown after a wrong token');
+
+  // b. Sign in; the live view.
+  await page.fill('#token-input', token);
+  await page.click('#signin-button');
+  await waitFor(page, 'signing in with TOKEN did not show the dashboard', () => {
+    const app = document.getElementById('app');
+    return app && !app.hidden && document.getElementById('signin').hidden;
+  });
+  const stored = await page.evaluate(() => localStorage.getItem('posetrack.token'));
+  if (stored !== token) fail('the token is not kept in localStorage under posetrack.token');
+  if (!page.url().includes('#/live')) await page.evaluate(() => (location.hash = '#/live'));
+  await waitFor(page, 'the live view (#view-live) is not shown', () => {
+    const v = document.getElementById('view-live');
+    return v && !v.hidden;
+  });
+
+  const readMarker = () =>
+    page.evaluate((id) => {
+      const m = window.posetrack && window.posetrack.markers && window.posetrack.markers[id];
+      return m ? { x: m.x, y: m.y, z: m.z, heading: m.heading, t: m.t, seq: m.seq } : null;
+    }, subjectId);
+  await waitFor(
+    page,
+    `no marker for subject ${subjectId} in window.posetrack.markers`,
+    (id) => !!(window.posetrack && window.posetrack.markers && window.posetrack.markers[id]),
+    subjectId,
+  );
+  const m1 = await readMarker();
+  await page.waitForTimeout(1000);
+  const m2 = await readMarker();
+  if (m1.x === m2.x && m1.y === m2.y) {
+    fail(`the marker of subject ${subjectId} did not move in 1 s (seq ${m1.seq} then ${m2.seq}, x ${m1.x}, y ${m1.y})`);
+  }
+
+  // Compare with GET /position once both are on the same estimate.
+  let match = null;
+  let lastTry = null;
+  for (let i = 0; i < 12 && !match; i++) {
+    const before = await readMarker();
+    const pos = await apiCall(base, token, `/subjects/${subjectId}/position`);
+    if (pos.status !== 200) fail(`GET /subjects/${subjectId}/position: HTTP ${pos.status} ${JSON.stringify(pos.body)}`);
+    const after = await readMarker();
+    const p = pos.body;
+    lastTry = { marker_seq: [before.seq, after.seq], position_seq: p.seq };
+    if (after.seq === p.seq) match = { marker: after, position: p };
+    else if (before.seq === p.seq) match = { marker: before, position: p };
+    else await page.waitForTimeout(20 * (i % 3));
+  }
+  if (!match) fail(`the marker and GET .../position never showed the same seq: ${JSON.stringify(lastTry)}`);
+  const dx = Math.abs(match.marker.x - match.position.x);
+  const dy = Math.abs(match.marker.y - match.position.y);
+  if (!(dx <= 0.01 && dy <= 0.01)) {
+    fail(
+      `at seq ${match.position.seq} the marker is at (${match.marker.x}, ${match.marker.y}) but the service says ` +
+        `(${match.position.x}, ${match.position.y})`,
+    );
+  }
+  const li = page.locator(`#subject-list li[data-subject-id="${subjectId}"]`);
+  if ((await li.count()) !== 1) fail(`#subject-list has no single li[data-subject-id="${subjectId}"]`);
+  await li.click();
+  await waitFor(
+    page,
+    `clicking the subject's list item did not give it the class "following"`,
+    (id) => {
+      const el = document.querySelector(`#subject-list li[data-subject-id="${id}"]`);
+      return el && el.classList.contains('following');
+    },
+    subjectId,
+  );
+  const liXY = await li.evaluate((el) => [Number(el.dataset.x), Number(el.dataset.y)]);
+  if (!liXY.every(Number.isFinite)) fail('the subject list item has no numeric data-x and data-y');
+  await page.waitForTimeout(1500);
+  const stats = await page.evaluate(() => ({ ...window.posetrack.stats }));
+  if (!(stats.frames > 0 && stats.messages > 0)) fail(`the live view drew nothing: ${JSON.stringify(stats)}`);
+  await page.screenshot({ path: shot('live.png') });
+
+  // c. An evaluation, opened directly.
+  const ev = await apiCall(base, token, `/evaluations/${evaluationId}`);
+  if (ev.status !== 200) fail(`GET /evaluations/${evaluationId}: HTTP ${ev.status} ${JSON.stringify(ev.body)}`);
+  const sessionIds = ev.body.result.sessions.map((s) => s.session_id);
+  await page.evaluate((id) => (location.hash = `#/evaluations/${id}`), evaluationId);
+  await waitFor(
+    page,
+    `#evaluation-table does not show one row per session (${sessionIds.length})`,
+    (n) => {
+      const res = document.getElementById('evaluation-result');
+      const rows = document.querySelectorAll('#evaluation-table tbody tr[data-session-id]');
+      return res && !res.hidden && rows.length === n;
+    },
+    sessionIds.length,
+  );
+  const rowIds = await page.$$eval('#evaluation-table tbody tr[data-session-id]', (rows) =>
+    rows.map((r) => Number(r.dataset.sessionId)),
+  );
+  if (JSON.stringify(rowIds) !== JSON.stringify(sessionIds)) {
+    fail(`#evaluation-table rows are sessions ${JSON.stringify(rowIds)}, the evaluation has ${JSON.stringify(sessionIds)}`);
+  }
+  const plots = await waitFor(
+    page,
+    'window.posetrack.plots does not show the error plot with 2 series and the trajectory plot with 3, with points',
+    () => {
+      const p = window.posetrack && window.posetrack.plots;
+      if (!p || !p.error || !p.trajectory) return null;
+      const ok = p.error.series === 2 && p.error.points > 0 && p.trajectory.series === 3 && p.trajectory.points > 0;
+      return ok ? { error: { ...p.error }, trajectory: { ...p.trajectory } } : null;
+    },
+  );
+  for (const id of ['plot-error', 'plot-trajectory']) {
+    if ((await page.locator(`#${id} canvas`).count()) < 1) fail(`#${id} has no canvas`);
+  }
+  await page.waitForTimeout(300);
+  await page.screenshot({ path: shot('evaluation.png'), fullPage: true });
+
+  // d. A bad upload: the server's message, next to the form.
+  const tmp = fs.mkdtempSync(path.join(os.tmpdir(), 'posetrack-upload-'));
+  const badName = 'bad-times.json';
+  const badFile = path.join(tmp, badName);
+  const frames = [];
+  for (let i = 0; i < 12; i++) {
+    frames.push({ t: i === 2 ? 0.005 : i * 0.01, position: [0.01 * i, 0, 1], orientations: [{ quat: [1, 0, 0, 0] }] });
+  }
+  const badSession = {
+    format_version: 1,
+    name: 'bad-times',
+    devices: [{ name: 'pelvis', segment: 'pelvis', euler: 'ZYX' }],
+    heading_device: 'pelvis',
+    frames,
+  };
+  fs.writeFileSync(badFile, JSON.stringify(badSession));
+  const form = new FormData();
+  form.append('noise', 'mems');
+  form.append('seed', '0');
+  form.append('file', new Blob([fs.readFileSync(badFile)], { type: 'application/json' }), badName);
+  const direct = await apiCall(base, token, `/subjects/${subjectId}/sessions`, { method: 'POST', body: form });
+  if (direct.status !== 400 || !direct.body || !direct.body.error) {
+    fail(`the invalid session posted from Node gave HTTP ${direct.status} ${JSON.stringify(direct.body)}, not a 400 error`);
+  }
+  const serverMessage = direct.body.error.message;
+
+  await page.evaluate(() => (location.hash = '#/sessions'));
+  await waitFor(page, 'the sessions page (#view-sessions) is not shown', () => {
+    const v = document.getElementById('view-sessions');
+    return v && !v.hidden && document.querySelectorAll('#sessions-subject option').length > 0;
+  });
+  await page.selectOption('#sessions-subject', subjectId);
+  await page.setInputFiles('#upload-file', badFile);
+  await page.selectOption('#upload-noise', 'mems');
+  await page.click('#upload-submit');
+  const shown = await waitFor(
+    page,
+    `#upload-error does not show the server's message "${serverMessage}"`,
+    (msg) => {
+      const e = document.getElementById('upload-error');
+      return e && !e.hidden && e.textContent.includes(msg) ? e.textContent : null;
+    },
+    serverMessage,
+  );
+  const details = direct.body.error.details || {};
+  for (const k of ['field', 'frame_index']) {
+    if (details[k] !== undefined && !shown.includes(String(details[k]))) {
+      fail(`#upload-error does not show details.${k} (${details[k]}): ${shown}`);
+    }
+  }
+  await page.screenshot({ path: shot('upload-error.png'), fullPage: true });
+  fs.rmSync(tmp, { recursive: true, force: true });
+
+  // e. Nothing outside the server.
+  if (foreign.length) fail(`the page made requests outside ${origin}: ${foreign.join(', ')}`);
+  if (pageErrors.length) fail(`the page threw: ${pageErrors.join(' | ')}`);
+
+  console.log(
+    JSON.stringify({
+      ok: true,
+      requests: requests.length,
+      marker: match.marker,
+      position_seq: match.position.seq,
+      position_error_m: Math.hypot(dx, dy),
+      live_stats: stats,
+      evaluation_sessions: sessionIds.length,
+      plots,
+      upload_error: serverMessage,
+      screenshots: ['signin.png', 'live.png', 'evaluation.png', 'upload-error.png'].map(shot),
+    }),
+  );
+}
+
+const state = { browser: null, page: null, shotDir: null };
+try {
+  await main(state);
+  await state.browser.close();
+  process.exit(0);
+} catch (err) {
+  const msg = err instanceof Failure ? err.message : err && err.stack ? err.stack : String(err);
+  console.error(`dashboard.mjs: FAILED: ${msg}`);
+  if (state.page && state.shotDir) {
+    const p = path.join(state.shotDir, 'dashboard-failure.png');
+    await state.page.screenshot({ path: p, fullPage: true }).then(
+      () => console.error(`dashboard.mjs: the page at the failure: ${p}`),
+      () => {},
+    );
+  }
+  if (state.browser) await state.browser.close().catch(() => {});
+  process.exit(1);
+}
