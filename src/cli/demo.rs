@@ -3,7 +3,8 @@
 //! It creates a subject, uploads the protocol-L training trials (BVH through virtual sensors,
 //! `mems`), trains a model, uploads and evaluates the long walks, and then replays the walks
 //! through the gateway WebSocket at real time (or `--speed` times faster), over and over, until
-//! Ctrl-C. Everything goes over HTTP and WebSocket exactly as a gateway and an analyst would.
+//! Ctrl-C. A directory of CMU originals (`16.asf`, `16_NN.amc`) works too: the locomotion trials
+//! there are trained on and protocol A's test trials among them replayed. Everything goes over HTTP and WebSocket exactly as a gateway and an analyst would.
 
 use crate::core::sensors::NoisePreset;
 use crate::core::session::CaptureSession;
@@ -32,39 +33,82 @@ pub struct DemoArgs {
     /// Directory of the web pages.
     #[arg(long, env = "POSETRACK_STATIC")]
     pub static_dir: Option<PathBuf>,
-    /// Stop after one pass over the walks instead of looping.
+    /// Stop after one pass over the replayed trials instead of looping.
     #[arg(long)]
     pub once: bool,
 }
 
 const WHERE_TO_GET_DATA: &str = "\
-posetrack demo needs motion capture to train on and to replay. It looks for the layout of the
-project's shared data directory:
-  DIR/cmu/subject16_snu_retargeted_30fps/16_11.bvh ... 16_58.bvh   (CMU subject 16, retargeted)
-  DIR/snu_long_walks_30fps/walk_*.bvh                              (the eight long walks)
-Point --data (or POSETRACK_DATA) at such a directory, e.g. ../shared/data beside this repository.
-The trials are those of the CMU Graphics Lab Motion Capture Database (mocap.cs.cmu.edu), subject 16;
-the CMU originals (16.asf and 16_NN.amc) can be uploaded through the API as well (the ASF/AMC importer
-reads them: POST /api/v1/subjects/{id}/sessions with an asf part and amc parts).";
+posetrack demo needs motion capture of one person to train on and to replay. Either
+  - the project's shared data directory (../shared/data beside this repository):
+      DIR/cmu/subject16_snu_retargeted_30fps/16_11.bvh ... 16_58.bvh   (CMU subject 16, retargeted)
+      DIR/snu_long_walks_30fps/walk_*.bvh                              (the eight long walks)
+  - or subject 16 of the CMU Graphics Lab Motion Capture Database (mocap.cs.cmu.edu, free for
+    research): download 16.asf and the 16_NN.amc trials into one directory; the ASF/AMC importer
+    reads them, the locomotion trials 16_11 to 16_58 are trained on and protocol A's test trials
+    among them replayed.
+Point --data (or POSETRACK_DATA) at that directory.";
 
-fn check_data(dir: &Path) -> Result<(Vec<PathBuf>, Vec<PathBuf>), String> {
+/// The demo's data: what to train on and what to replay (with ground truth, for the evaluation).
+struct DemoData {
+    /// The ASF skeleton when the files are CMU ASF/AMC originals.
+    asf: Option<PathBuf>,
+    train: Vec<PathBuf>,
+    replay: Vec<PathBuf>,
+}
+
+/// The shared data layout (protocol L: S16 BVH and the long walks), else a directory of CMU
+/// originals (`16.asf` with `16_NN.amc`: the locomotion trials 16_11 to 16_58 that are there,
+/// protocol A's test trials held out for the replay).
+fn find_data(dir: &Path) -> Result<DemoData, String> {
     let split = Protocol::L.splits(dir).remove(0);
-    let missing: Vec<&PathBuf> = split
-        .train
-        .iter()
-        .chain(&split.test)
-        .filter(|p| !p.is_file())
-        .collect();
-    if !missing.is_empty() {
-        return Err(format!(
-            "no demo data in {} ({} of {} files missing, e.g. {})\n\n{WHERE_TO_GET_DATA}",
-            dir.display(),
-            missing.len(),
-            split.train.len() + split.test.len(),
-            missing[0].display()
-        ));
+    if split.train.iter().chain(&split.test).all(|p| p.is_file()) {
+        return Ok(DemoData {
+            asf: None,
+            train: split.train,
+            replay: split.test,
+        });
     }
-    Ok((split.train, split.test))
+    for asf_dir in [dir.to_path_buf(), dir.join("cmu/subject16_original")] {
+        let asf = asf_dir.join("16.asf");
+        if !asf.is_file() {
+            continue;
+        }
+        let amcs: Vec<(String, PathBuf)> = protocols::s16_locomotion()
+            .into_iter()
+            .map(|n| (n.clone(), asf_dir.join(format!("{n}.amc"))))
+            .filter(|(_, p)| p.is_file())
+            .collect();
+        if amcs.is_empty() {
+            continue;
+        }
+        let held: Vec<PathBuf> = amcs
+            .iter()
+            .filter(|(n, _)| protocols::PROTOCOL_A_TEST.contains(&n.as_str()))
+            .map(|(_, p)| p.clone())
+            .collect();
+        let train: Vec<PathBuf> = amcs
+            .iter()
+            .map(|(_, p)| p.clone())
+            .filter(|p| !held.contains(p))
+            .collect();
+        // With too few files to hold any out, train and replay on the same ones.
+        let (train, replay) = match (train.is_empty(), held.is_empty()) {
+            (false, false) => (train, held),
+            (false, true) => (train.clone(), train),
+            (true, _) => (held.clone(), held),
+        };
+        return Ok(DemoData {
+            asf: Some(asf),
+            train,
+            replay,
+        });
+    }
+    Err(format!(
+        "no demo data in {} (e.g. {} is missing, and there is no 16.asf with 16_NN.amc files)\n\n{WHERE_TO_GET_DATA}",
+        dir.display(),
+        split.train[0].display()
+    ))
 }
 
 struct Client {
@@ -95,20 +139,30 @@ impl Client {
         self.call(self.http.get(format!("{}{path}", self.base)))
             .await
     }
-    async fn upload(&self, subject: i64, files: &[PathBuf]) -> Result<Vec<i64>, String> {
+    async fn upload(
+        &self,
+        subject: i64,
+        asf: Option<&Path>,
+        files: &[PathBuf],
+    ) -> Result<Vec<i64>, String> {
         let mut form = reqwest::multipart::Form::new()
             .text("noise", "mems")
             .text("seed", "0");
+        let part = if asf.is_some() { "amc" } else { "file" };
+        if let Some(a) = asf {
+            let bytes = std::fs::read(a).map_err(|e| format!("{}: {e}", a.display()))?;
+            form = form.part(
+                "asf",
+                reqwest::multipart::Part::bytes(bytes).file_name("16.asf"),
+            );
+        }
         for f in files {
             let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
             let name = f
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default();
-            form = form.part(
-                "file",
-                reqwest::multipart::Part::bytes(bytes).file_name(name),
-            );
+            form = form.part(part, reqwest::multipart::Part::bytes(bytes).file_name(name));
         }
         let v = self
             .call(
@@ -129,7 +183,7 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
     if !(a.speed.is_finite() && a.speed > 0.0) {
         return Err("--speed must be a positive number".into());
     }
-    let (train, walks) = check_data(&a.data)?;
+    let data = find_data(&a.data)?;
     super::serve::init_tracing();
     let db = match &a.db {
         Some(p) => p.clone(),
@@ -154,13 +208,12 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?
-        .block_on(demo(cfg, train, walks, a.speed, a.once))
+        .block_on(demo(cfg, data, a.speed, a.once))
 }
 
 async fn demo(
     cfg: ServerConfig,
-    train: Vec<PathBuf>,
-    walks: Vec<PathBuf>,
+    data: DemoData,
     speed: f64,
     once: bool,
 ) -> Result<(), Box<dyn std::error::Error>> {
@@ -186,13 +239,14 @@ async fn demo(
         )
         .await?;
     let sid = subject["id"].as_i64().ok_or("subject id")?;
+    let kind = if data.asf.is_some() { "ASF/AMC" } else { "BVH" };
     println!(
-        "uploading {} training trials (BVH, virtual sensors, mems) ...",
-        train.len()
+        "uploading {} training trials ({kind}, virtual sensors, mems) ...",
+        data.train.len()
     );
-    let train_ids = c.upload(sid, &train).await?;
-    println!("uploading the {} long walks ...", walks.len());
-    let walk_ids = c.upload(sid, &walks).await?;
+    let train_ids = c.upload(sid, data.asf.as_deref(), &data.train).await?;
+    println!("uploading the {} trials to replay ...", data.replay.len());
+    let walk_ids = c.upload(sid, data.asf.as_deref(), &data.replay).await?;
     let job = c
         .post(
             &format!("/api/v1/subjects/{sid}/models"),
@@ -226,7 +280,7 @@ async fn demo(
         .await?;
     let s = &ev["result"]["summary"];
     println!(
-        "evaluation {} on the long walks: PDE median {:.1} % (double integration {:.1} %), manifold wins {} of {} on final error",
+        "evaluation {} on the replayed trials: PDE median {:.1} % (double integration {:.1} %), manifold wins {} of {} on final error",
         ev["id"],
         s["manifold"]["median_pde_percent"]
             .as_f64()
@@ -256,9 +310,11 @@ async fn demo(
     println!("Evaluation:      http://{addr}/#/evaluations/{}", ev["id"]);
     println!("Operator token:  {operator}");
     println!("Admin token:     {admin}");
-    println!("Replaying the long walks through the gateway socket at {speed}x; Ctrl-C stops.");
-    let opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
-    let sessions: Vec<CaptureSession> = walks
+    println!("Replaying them through the gateway socket at {speed}x; Ctrl-C stops.");
+    let mut opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
+    opts.asf = data.asf.clone();
+    let sessions: Vec<CaptureSession> = data
+        .replay
         .iter()
         .map(|p| protocols::load_session(p, &opts))
         .collect::<Result<_, _>>()?;
