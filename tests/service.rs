@@ -1036,7 +1036,7 @@ async fn the_binary_prints_one_admin_token_and_stops_on_sigterm() {
 /// (write transactions take the lock up front instead of failing with "database is locked").
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_uploads_and_training_all_succeed() {
-    let mut s = TestServer::start("concurrent").await;
+    let s = TestServer::start("concurrent").await;
     let (sid, files) = trained_subject(&s, &["16_11", "16_13"]).await;
     let s = std::sync::Arc::new(s);
     let mut tasks = Vec::new();
