@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::server::TestServer;
+use common::server::{TestServer, upload_bvh, wait_for_job};
 use common::{data_dir, data_file};
 use posetrack::core::sensors::NoisePreset;
 use posetrack::protocols::{LoadOptions, Protocol, load_session};
@@ -70,36 +70,6 @@ async fn node(script: &str, env: &[(&str, String)]) -> Value {
     v
 }
 
-async fn upload(s: &TestServer, sid: i64, files: &[PathBuf]) -> Vec<i64> {
-    let mut form = reqwest::multipart::Form::new()
-        .text("noise", "mems")
-        .text("seed", "0");
-    for f in files {
-        let name = f.file_name().unwrap().to_string_lossy().into_owned();
-        form = form.part(
-            "file",
-            reqwest::multipart::Part::bytes(std::fs::read(f).unwrap()).file_name(name),
-        );
-    }
-    let (st, v) = s
-        .call(
-            s.req(
-                reqwest::Method::POST,
-                &format!("/api/v1/subjects/{sid}/sessions"),
-                &s.admin,
-            )
-            .multipart(form),
-        )
-        .await;
-    assert_eq!(st, 201, "{v}");
-    v["sessions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x["id"].as_i64().unwrap())
-        .collect()
-}
-
 async fn train(s: &TestServer, sid: i64, ids: &[i64]) {
     let (st, job) = s
         .post(
@@ -109,17 +79,8 @@ async fn train(s: &TestServer, sid: i64, ids: &[i64]) {
         )
         .await;
     assert_eq!(st, 202, "{job}");
-    for _ in 0..1200 {
-        let (_, j) = s
-            .get(&format!("/api/v1/jobs/{}", job["id"]), &s.admin)
-            .await;
-        match j["status"].as_str().unwrap() {
-            "done" => return,
-            "failed" => panic!("training failed: {j}"),
-            _ => tokio::time::sleep(Duration::from_millis(100)).await,
-        }
-    }
-    panic!("training did not finish");
+    let job = wait_for_job(s, &s.admin, job["id"].as_i64().unwrap()).await;
+    assert_eq!(job["status"], json!("done"), "{job}");
 }
 
 /// The live marker follows a replayed trial and agrees with `GET .../position` within 1 cm; the
@@ -133,8 +94,8 @@ async fn dashboard_in_a_real_browser() {
         .await;
     let sid = subj["id"].as_i64().unwrap();
     let split = &Protocol::A.splits(&data_dir())[0];
-    let train_ids = upload(&s, sid, &split.train).await;
-    let test_ids = upload(&s, sid, &split.test[..3]).await;
+    let train_ids = upload_bvh(&s, &s.admin, sid, &split.train).await;
+    let test_ids = upload_bvh(&s, &s.admin, sid, &split.test[..3]).await;
     train(&s, sid, &train_ids).await;
     let (st, ev) = s
         .post(
@@ -204,7 +165,7 @@ async fn dashboard_frame_rate_with_20_subjects_at_100_hz() {
             )
             .await;
         let sid = subj["id"].as_i64().unwrap();
-        let ids = upload(&s, sid, &files).await;
+        let ids = upload_bvh(&s, &s.admin, sid, &files).await;
         train(&s, sid, &ids).await;
         subjects.push(sid);
     }

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::server::{TestServer, Ws, close_code, recv, send};
+use common::server::{TestServer, Ws, close_code, recv, send, upload_bvh, wait_for_job};
 use common::{data_dir, data_file};
 use posetrack::core::model::TranslationModel;
 use posetrack::core::sensors::NoisePreset;
@@ -15,40 +15,6 @@ use serde_json::{Value, json};
 use std::time::Duration;
 
 const S16: &str = "cmu/subject16_snu_retargeted_30fps";
-
-/// Uploads BVH files in one multipart request with virtual-sensor options.
-async fn upload_bvh(
-    s: &TestServer,
-    token: &str,
-    subject: i64,
-    files: &[std::path::PathBuf],
-) -> Vec<i64> {
-    let mut form = reqwest::multipart::Form::new()
-        .text("noise", "mems")
-        .text("seed", "0");
-    for f in files {
-        let bytes = std::fs::read(f).unwrap();
-        let name = f.file_name().unwrap().to_string_lossy().into_owned();
-        form = form.part(
-            "file",
-            reqwest::multipart::Part::bytes(bytes).file_name(name),
-        );
-    }
-    let (st, v) = s
-        .call(
-            s.req(
-                reqwest::Method::POST,
-                &format!("/api/v1/subjects/{subject}/sessions"),
-                token,
-            )
-            .multipart(form),
-        )
-        .await;
-    assert_eq!(st, 201, "{v}");
-    let sessions = v["sessions"].as_array().unwrap();
-    assert_eq!(sessions.len(), files.len());
-    sessions.iter().map(|x| x["id"].as_i64().unwrap()).collect()
-}
 
 /// A subject with the given S16 trials uploaded (mems, seed 0) and a model trained on them.
 async fn trained_subject(s: &TestServer, trials: &[&str]) -> (i64, Vec<std::path::PathBuf>) {
@@ -71,28 +37,6 @@ async fn trained_subject(s: &TestServer, trials: &[&str]) -> (i64, Vec<std::path
     let job = wait_for_job(s, &s.admin, job["id"].as_i64().unwrap()).await;
     assert_eq!(job["status"], json!("done"), "{job}");
     (sid, files)
-}
-
-async fn wait_for_job(s: &TestServer, token: &str, job: i64) -> Value {
-    let mut last_progress = 0.0;
-    for _ in 0..1200 {
-        let (st, j) = s.get(&format!("/api/v1/jobs/{job}"), token).await;
-        assert_eq!(st, 200, "{j}");
-        let p = j["progress"].as_f64().unwrap();
-        assert!((0.0..=1.0).contains(&p), "progress {p}");
-        assert!(
-            p + 1e-12 >= last_progress,
-            "progress went back: {last_progress} -> {p}"
-        );
-        last_progress = p;
-        match j["status"].as_str().unwrap() {
-            "done" | "failed" => return j,
-            "queued" | "running" => {}
-            other => panic!("unknown status {other}"),
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    panic!("job {job} did not finish in 2 minutes");
 }
 
 fn sample_json(f: &posetrack::core::session::Frame) -> Value {

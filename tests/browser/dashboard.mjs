@@ -19,7 +19,7 @@
 //   e. no request of the page leaves BASE_URL's origin
 // and prints one JSON line {"ok": true, ...}.
 
-import { chromium } from 'playwright-core';
+import { launchChromium } from './chromium.mjs';
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
@@ -79,21 +79,7 @@ async function main(state) {
   fs.mkdirSync(shotDir, { recursive: true });
   state.shotDir = shotDir;
   const shot = (name) => path.join(shotDir, name);
-  const executablePath = process.env.CHROMIUM || '/usr/bin/chromium';
-  if (!fs.existsSync(executablePath)) fail(`no Chromium at ${executablePath} (set CHROMIUM)`);
-
-  const browser = await chromium.launch({
-    executablePath,
-    args: [
-      '--headless',
-      '--no-sandbox',
-      '--disable-gpu',
-      '--disable-background-networking',
-      '--disable-component-update',
-      '--disable-sync',
-      '--no-first-run',
-    ],
-  });
+  const browser = await launchChromium(fail);
   state.browser = browser;
   const context = await browser.newContext({ viewport: { width: 1440, height: 900 } });
 

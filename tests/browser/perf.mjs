@@ -13,7 +13,7 @@
 //   {"ok": true, "fps": ..., "latency_p50_ms": ..., "latency_p95_ms": ..., "messages_per_s": ..., "subjects": N}
 // and exits 1 when fewer than MIN_SUBJECTS markers were seen.
 
-import { chromium } from 'playwright-core';
+import { launchChromium } from './chromium.mjs';
 import fs from 'node:fs';
 import path from 'node:path';
 
@@ -43,21 +43,7 @@ async function main(state) {
   if (!(durationS > 0)) fail(`DURATION_S must be a positive number, not ${process.env.DURATION_S}`);
   fs.mkdirSync(shotDir, { recursive: true });
   state.shotDir = shotDir;
-  const executablePath = process.env.CHROMIUM || '/usr/bin/chromium';
-  if (!fs.existsSync(executablePath)) fail(`no Chromium at ${executablePath} (set CHROMIUM)`);
-
-  const browser = await chromium.launch({
-    executablePath,
-    args: [
-      '--headless',
-      '--no-sandbox',
-      '--disable-gpu',
-      '--disable-background-networking',
-      '--disable-component-update',
-      '--disable-sync',
-      '--no-first-run',
-    ],
-  });
+  const browser = await launchChromium(fail);
   state.browser = browser;
   const context = await browser.newContext({ viewport: { width: 1440, height: 900 } });
   await context.addInitScript((t) => {

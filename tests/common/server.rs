@@ -196,3 +196,61 @@ pub async fn close_code(ws: &mut Ws) -> (u16, String) {
         }
     }
 }
+
+/// Uploads BVH files in one multipart request with `mems` virtual sensors, seed 0; returns the
+/// session ids.
+pub async fn upload_bvh(
+    s: &TestServer,
+    token: &str,
+    subject: i64,
+    files: &[std::path::PathBuf],
+) -> Vec<i64> {
+    let mut form = reqwest::multipart::Form::new()
+        .text("noise", "mems")
+        .text("seed", "0");
+    for f in files {
+        let bytes = std::fs::read(f).unwrap();
+        let name = f.file_name().unwrap().to_string_lossy().into_owned();
+        form = form.part(
+            "file",
+            reqwest::multipart::Part::bytes(bytes).file_name(name),
+        );
+    }
+    let (st, v) = s
+        .call(
+            s.req(
+                reqwest::Method::POST,
+                &format!("/api/v1/subjects/{subject}/sessions"),
+                token,
+            )
+            .multipart(form),
+        )
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let sessions = v["sessions"].as_array().unwrap();
+    assert_eq!(sessions.len(), files.len());
+    sessions.iter().map(|x| x["id"].as_i64().unwrap()).collect()
+}
+
+/// Polls a training job until it ends; checks that progress stays in [0, 1] and never goes back.
+pub async fn wait_for_job(s: &TestServer, token: &str, job: i64) -> Value {
+    let mut last_progress = 0.0;
+    for _ in 0..1200 {
+        let (st, j) = s.get(&format!("/api/v1/jobs/{job}"), token).await;
+        assert_eq!(st, 200, "{j}");
+        let p = j["progress"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&p), "progress {p}");
+        assert!(
+            p + 1e-12 >= last_progress,
+            "progress went back: {last_progress} -> {p}"
+        );
+        last_progress = p;
+        match j["status"].as_str().unwrap() {
+            "done" | "failed" => return j,
+            "queued" | "running" => {}
+            other => panic!("unknown status {other}"),
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    panic!("job {job} did not finish in 2 minutes");
+}
