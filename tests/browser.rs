@@ -139,6 +139,7 @@ async fn dashboard_in_a_real_browser() {
         "signin.png",
         "live.png",
         "evaluation.png",
+        "history.png",
         "upload-error.png",
     ] {
         assert!(shot_dir().join(shot).is_file(), "{shot} saved");

@@ -3,6 +3,7 @@
 // view following the marker.
 
 import { api } from './api.js';
+import { probe } from './probe.js';
 import { FloorView } from './floor.js';
 import { el, num, duration, subjectColour, say } from './util.js';
 import {
@@ -160,7 +161,26 @@ function tick(now) {
   }
   draw();
   updateReadout();
+  publish();
   if (playing) requestDraw();
+}
+
+/** What the replay shows, for the browser tests: `window.posetrack.history`. */
+function publish() {
+  if (!track) {
+    probe.history = null;
+    return;
+  }
+  const s = track.points.length ? stateAt(replayT) : null;
+  probe.history = {
+    subjectId: track.subjectId,
+    points: track.points.length,
+    total: track.total,
+    replayT,
+    playing,
+    x: s ? s.x : null,
+    y: s ? s.y : null,
+  };
 }
 
 function setPlaying(on) {
@@ -198,6 +218,7 @@ async function load() {
       drawIndex[i] = k++;
     }
     track = { subjectId: id, points, tl, drawIndex, total: res.total };
+    publish();
     fillStreams(points);
     replayT = 0;
     const end = points.length ? tl.T[tl.T.length - 1] : 0;

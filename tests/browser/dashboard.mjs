@@ -15,6 +15,7 @@
 //      (same seq) within 1 cm; following it works                                  live.png
 //   c. #/evaluations/EVALUATION_ID: one table row per session, the error plot has
 //      2 series with points, the trajectory plot 3                                 evaluation.png
+//   f. the history page loads the subject's track and replays it (marker moves)  history.png
 //   d. an invalid session upload shows the server's own error message            upload-error.png
 //   e. no request of the page leaves BASE_URL's origin
 // and prints one JSON line {"ok": true, ...}.
@@ -241,6 +242,37 @@ async function main(state) {
   await page.waitForTimeout(300);
   await page.screenshot({ path: shot('evaluation.png'), fullPage: true });
 
+  // f. History and replay: the subject's stored track loads (as many points as GET .../track
+  // gives), and playing it at 10x moves the replay marker along it.
+  const track = await apiCall(base, token, `/subjects/${subjectId}/track?max_points=5000`);
+  if (track.status !== 200) fail(`GET .../track gave HTTP ${track.status}`);
+  await page.evaluate(() => (location.hash = '#/history'));
+  await waitFor(page, 'the history page (#history-subject) has no subjects', () =>
+    document.querySelectorAll('#history-subject option').length > 0,
+  );
+  await page.selectOption('#history-subject', subjectId);
+  await page.click('#history-load');
+  const loaded = await waitFor(
+    page,
+    'the history page did not load the track',
+    (n) => {
+      const h = window.posetrack.history;
+      return h && h.points >= n ? h : null;
+    },
+    Math.min(track.body.points.length, 5000),
+  );
+  if (loaded.points < 2) fail(`the history page loaded ${loaded.points} points`);
+  await page.selectOption('#replay-speed', '10');
+  await page.click('#replay-play');
+  await page.waitForTimeout(1500);
+  const replayed = await page.evaluate(() => window.posetrack.history);
+  if (!(replayed.replayT > 1)) fail(`the replay did not advance: ${JSON.stringify(replayed)}`);
+  if (Math.hypot(replayed.x - loaded.x, replayed.y - loaded.y) < 1e-6) {
+    fail(`the replay marker did not move: ${JSON.stringify(loaded)} -> ${JSON.stringify(replayed)}`);
+  }
+  await page.screenshot({ path: shot('history.png') });
+  const history = { points: loaded.points, total: loaded.total, replay_t: replayed.replayT };
+
   // d. A bad upload: the server's message, next to the form.
   const tmp = fs.mkdtempSync(path.join(os.tmpdir(), 'posetrack-upload-'));
   const badName = 'bad-times.json';
@@ -309,7 +341,8 @@ async function main(state) {
       evaluation_sessions: sessionIds.length,
       plots,
       upload_error: serverMessage,
-      screenshots: ['signin.png', 'live.png', 'evaluation.png', 'upload-error.png'].map(shot),
+      history,
+      screenshots: ['signin.png', 'live.png', 'evaluation.png', 'history.png', 'upload-error.png'].map(shot),
     }),
   );
 }
