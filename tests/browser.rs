@@ -140,6 +140,7 @@ async fn dashboard_in_a_real_browser() {
         "live.png",
         "evaluation.png",
         "history.png",
+        "models.png",
         "upload-error.png",
     ] {
         assert!(shot_dir().join(shot).is_file(), "{shot} saved");

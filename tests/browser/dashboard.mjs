@@ -16,6 +16,7 @@
 //   c. #/evaluations/EVALUATION_ID: one table row per session, the error plot has
 //      2 series with points, the trajectory plot 3                                 evaluation.png
 //   f. the history page loads the subject's track and replays it (marker moves)  history.png
+//   g. models: a training job from the page finishes, another version activated  models.png
 //   d. an invalid session upload shows the server's own error message            upload-error.png
 //   e. no request of the page leaves BASE_URL's origin
 // and prints one JSON line {"ok": true, ...}.
@@ -273,6 +274,44 @@ async function main(state) {
   await page.screenshot({ path: shot('history.png') });
   const history = { points: loaded.points, total: loaded.total, replay_t: replayed.replayT };
 
+  // g. Models: the versions table, a training job started from the page with its progress bar,
+  // and activating another version.
+  await page.evaluate(() => (location.hash = '#/models'));
+  await waitFor(page, 'the models page (#models-subject) has no subjects', () =>
+    document.querySelectorAll('#models-subject option').length > 0,
+  );
+  await page.selectOption('#models-subject', subjectId);
+  await waitFor(page, 'the models table does not list version 1', () =>
+    document.querySelector('#models-table tr[data-version="1"]'),
+  );
+  await waitFor(page, 'no sessions to train on in #train-sessions', () =>
+    document.querySelectorAll('#train-sessions input[name="train-session"]').length >= 2,
+  );
+  const boxes = page.locator('#train-sessions input[name="train-session"]');
+  await boxes.nth(0).check();
+  await boxes.nth(1).check();
+  await page.click('#train-submit');
+  await waitFor(
+    page,
+    'the training job started from the page did not finish (#train-progress data-status)',
+    () => document.getElementById('train-progress').dataset.status === 'done',
+    undefined,
+    60000,
+  );
+  await waitFor(page, 'the models table does not list the new version 2', () =>
+    document.querySelector('#models-table tr[data-version="2"]'),
+  );
+  await page.click('#models-table button.activate[data-version="1"]');
+  let activeV = null;
+  for (let i = 0; i < 50 && activeV !== 1; i++) {
+    await page.waitForTimeout(100);
+    const models = await apiCall(base, token, `/subjects/${subjectId}/models`);
+    const a = (models.body || []).find((m) => m.active);
+    activeV = a ? a.version : null;
+  }
+  if (activeV !== 1) fail(`activating version 1 from the page left version ${activeV} active`);
+  await page.screenshot({ path: shot('models.png'), fullPage: true });
+
   // d. A bad upload: the server's message, next to the form.
   const tmp = fs.mkdtempSync(path.join(os.tmpdir(), 'posetrack-upload-'));
   const badName = 'bad-times.json';
@@ -342,7 +381,7 @@ async function main(state) {
       plots,
       upload_error: serverMessage,
       history,
-      screenshots: ['signin.png', 'live.png', 'evaluation.png', 'history.png', 'upload-error.png'].map(shot),
+      screenshots: ['signin.png', 'live.png', 'evaluation.png', 'history.png', 'models.png', 'upload-error.png'].map(shot),
     }),
   );
 }
