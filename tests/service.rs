@@ -515,6 +515,9 @@ async fn tokens_and_roles_gate_every_route() {
     assert_eq!(body["error"]["code"], json!("unauthorized"));
     let (st, _) = s.get("/api/v1/subjects", "pt_not_a_token").await;
     assert_eq!(st, 401);
+    let (st, e) = s.get("/api/v1/no/such/route", &s.admin).await;
+    assert_eq!(st, 404);
+    assert_eq!(e["error"]["code"], json!("not_found"), "{e}");
     // The token query parameter is for WebSockets only.
     let r = s
         .http

@@ -130,11 +130,17 @@ pub fn openapi_json() -> String {
 pub fn router(state: Arc<AppState>, static_dir: PathBuf) -> axum::Router {
     let (api_router, doc) = api().split_for_parts();
     api_router
+        .route("/api/v1/{*rest}", axum::routing::any(no_such_route))
         .with_state(state)
         .merge(SwaggerUi::new("/docs").url("/api/v1/openapi.json", doc))
         .fallback_service(ServeDir::new(static_dir).append_index_html_on_directories(true))
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(TraceLayer::new_for_http())
+}
+
+/// Unknown routes under `/api/v1` answer with the API's JSON error, not the static pages' 404.
+async fn no_such_route(uri: axum::http::Uri) -> error::ApiError {
+    error::ApiError::not_found(format!("no such route: {}", uri.path())).with("field", "path")
 }
 
 /// How to run the server.
