@@ -4,11 +4,13 @@
 
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
+# No debug info in the image's binary (the repository's release profile keeps it for profiling).
+ENV CARGO_PROFILE_RELEASE_DEBUG=0
 # Dependencies first, so that source edits do not rebuild them.
 COPY Cargo.toml Cargo.lock ./
 RUN mkdir -p src benches && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
-    && echo 'fn main() {}' > benches/engine.rs \
-    && cargo build --release --locked \
+    && for b in engine service; do echo 'fn main() {}' > benches/$b.rs; done \
+    && cargo build --release --locked --bin posetrack \
     && rm -rf src benches
 COPY src src
 COPY migrations migrations
