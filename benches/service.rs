@@ -114,10 +114,12 @@ async fn run() {
         .collect();
 
     // An operator watches everything.
-    let (mut live, _) =
-        tokio_tungstenite::connect_async(format!("ws://{}/api/v1/ws/live?token={admin}", server.addr))
-            .await
-            .unwrap();
+    let (mut live, _) = tokio_tungstenite::connect_async(format!(
+        "ws://{}/api/v1/ws/live?token={admin}",
+        server.addr
+    ))
+    .await
+    .unwrap();
     let operator = tokio::spawn(async move {
         let (mut got, mut missed) = (0usize, 0usize);
         while let Some(Ok(m)) = live.next().await {
@@ -145,7 +147,9 @@ async fn run() {
             let (ws, _) = tokio_tungstenite::connect_async(url).await.unwrap();
             let (mut tx, mut rx) = ws.split();
             tx.send(Message::Text(
-                json!({"type": "open", "subject_id": sid}).to_string().into(),
+                json!({"type": "open", "subject_id": sid})
+                    .to_string()
+                    .into(),
             ))
             .await
             .unwrap();
