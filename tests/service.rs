@@ -4,7 +4,9 @@
 
 mod common;
 
-use common::server::{TestServer, Ws, close_code, recv, send, upload_bvh, wait_for_job};
+use common::server::{
+    TestServer, Ws, close_code, recv, send, send_valid, upload_bvh, wait_for_job,
+};
 use common::{data_dir, data_file};
 use posetrack::core::model::TranslationModel;
 use posetrack::core::sensors::NoisePreset;
@@ -351,7 +353,7 @@ async fn protocol_a_through_the_service_matches_the_engine() {
     // A gateway bound to the subject streams the held-out trial: single samples, then batches.
     let gateway = s.token("gateway", &[sid]).await;
     let mut gw = s.ws("/api/v1/ws/gateway", &gateway).await;
-    send(&mut gw, &json!({"type": "open", "subject_id": sid, "initial_position": start, "initial_heading": trial.initial_heading})).await;
+    send_valid(&mut gw, &json!({"type": "open", "subject_id": sid, "initial_position": start, "initial_heading": trial.initial_heading})).await;
     let opened = recv(&mut gw).await;
     assert_eq!(opened["type"], json!("opened"), "{opened}");
     assert_eq!(opened["model_version"], json!(1));
@@ -362,19 +364,19 @@ async fn protocol_a_through_the_service_matches_the_engine() {
     for f in &trial.frames[..20] {
         let mut m = sample_json(f);
         m["type"] = json!("sample");
-        send(&mut gw, &m).await;
+        send_valid(&mut gw, &m).await;
         got.extend(read_estimates(&mut gw, 1).await);
     }
     for chunk in trial.frames[20..half].chunks(7) {
         let batch: Vec<Value> = chunk.iter().map(sample_json).collect();
-        send(&mut gw, &json!({"type": "samples", "samples": batch})).await;
+        send_valid(&mut gw, &json!({"type": "samples", "samples": batch})).await;
         got.extend(read_estimates(&mut gw, chunk.len()).await);
     }
     // The connection drops; the gateway reconnects with its stream id and resumes.
     drop(gw);
     tokio::time::sleep(Duration::from_millis(100)).await;
     let mut gw = s.ws("/api/v1/ws/gateway", &gateway).await;
-    send(&mut gw, &json!({"type": "resume", "stream_id": stream_id})).await;
+    send_valid(&mut gw, &json!({"type": "resume", "stream_id": stream_id})).await;
     let resumed = recv(&mut gw).await;
     assert_eq!(resumed["type"], json!("opened"), "{resumed}");
     assert_eq!(resumed["resumed"], json!(true));
@@ -382,7 +384,7 @@ async fn protocol_a_through_the_service_matches_the_engine() {
     assert_estimate(&resumed["last"], &want[half - 1], half - 1);
     for chunk in trial.frames[half..].chunks(16) {
         let batch: Vec<Value> = chunk.iter().map(sample_json).collect();
-        send(&mut gw, &json!({"type": "samples", "samples": batch})).await;
+        send_valid(&mut gw, &json!({"type": "samples", "samples": batch})).await;
         got.extend(read_estimates(&mut gw, chunk.len()).await);
     }
     assert_eq!(got.len(), n);
@@ -398,6 +400,13 @@ async fn protocol_a_through_the_service_matches_the_engine() {
         assert_eq!(m["stream_id"].as_str().unwrap(), stream_id);
         assert_estimate(&m, w, i);
     }
+
+    // A new subscription (all subjects) answers with a snapshot holding the latest position.
+    send_valid(&mut live, &json!({"type": "subscribe", "subjects": null})).await;
+    let snap = recv(&mut live).await;
+    assert_eq!(snap["type"], json!("snapshot"), "{snap}");
+    assert_eq!(snap["subjects"], Value::Null);
+    assert_estimate(&snap["positions"][0], &want[n - 1], n - 1);
 
     // Latest position and the thinned track.
     let (st, pos) = s
@@ -433,13 +442,13 @@ async fn protocol_a_through_the_service_matches_the_engine() {
     assert_eq!(part["total"].as_u64().unwrap(), 21, "{part}");
 
     // Closing the stream stores everything and ends it for good.
-    send(&mut gw, &json!({"type": "close"})).await;
+    send_valid(&mut gw, &json!({"type": "close"})).await;
     let closed = recv(&mut gw).await;
     assert_eq!(closed["type"], json!("closed"));
     assert_eq!(closed["estimates"].as_u64().unwrap() as usize, n);
     assert_eq!(close_code(&mut gw).await.0, 1000);
     let mut gw = s.ws("/api/v1/ws/gateway", &gateway).await;
-    send(&mut gw, &json!({"type": "resume", "stream_id": stream_id})).await;
+    send_valid(&mut gw, &json!({"type": "resume", "stream_id": stream_id})).await;
     assert_eq!(close_code(&mut gw).await.0, 4410);
 
     // A second model version; activation chooses what live tracking uses.
@@ -472,7 +481,7 @@ async fn protocol_a_through_the_service_matches_the_engine() {
         .await;
     assert_eq!(st, 200);
     let mut gw = s.ws_query("/api/v1/ws/gateway", &gateway).await;
-    send(&mut gw, &json!({"type": "open", "subject_id": sid})).await;
+    send_valid(&mut gw, &json!({"type": "open", "subject_id": sid})).await;
     assert_eq!(recv(&mut gw).await["model_version"], json!(1));
 
     // Deleting the subject needs force while it has models.
@@ -1094,4 +1103,36 @@ async fn the_committed_openapi_document_is_current() {
         .unwrap();
     assert!(index.contains("posetrack"));
     s.stop().await;
+}
+
+/// The message schema's checker accepts the documented shapes and rejects others, so the checks
+/// on every received message (in `recv`) can fail.
+#[test]
+fn the_websocket_schema_rejects_what_it_does_not_describe() {
+    use common::schema::check_message;
+    let est = json!({"type": "estimate", "seq": 3, "t": 0.1, "x": 1.0, "y": 2.0, "z": 0.9,
+                     "heading": 0.5, "cluster": 7, "gap": false});
+    assert!(check_message("service_to_gateway", &est).is_ok());
+    let mut missing = est.clone();
+    missing.as_object_mut().unwrap().remove("gap");
+    assert!(check_message("service_to_gateway", &missing).is_err());
+    let mut extra = est.clone();
+    extra["speed"] = json!(1.0);
+    assert!(check_message("service_to_gateway", &extra).is_err());
+    let mut wrong = est.clone();
+    wrong["cluster"] = json!("seven");
+    assert!(check_message("service_to_gateway", &wrong).is_err());
+    let sample = json!({"type": "sample", "t": 0.0, "orientations": [{"quat": [1.0, 0.0, 0.0, 0.0]}, {"euler": [0.1, 0.2, 0.3]}]});
+    assert!(check_message("gateway_to_service", &sample).is_ok());
+    let short_quat =
+        json!({"type": "sample", "t": 0.0, "orientations": [{"quat": [1.0, 0.0, 0.0]}]});
+    assert!(check_message("gateway_to_service", &short_quat).is_err());
+    assert!(check_message("gateway_to_service", &json!({"type": "jump"})).is_err());
+    assert!(
+        check_message(
+            "service_to_operator",
+            &json!({"type": "lagged", "missed": 12})
+        )
+        .is_ok()
+    );
 }

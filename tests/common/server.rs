@@ -162,6 +162,15 @@ impl TestServer {
     }
 }
 
+/// Sends a message that must be valid for `gateway_to_service` or `operator_to_service`
+/// (tests sending malformed messages on purpose use [`send`]).
+pub async fn send_valid(ws: &mut Ws, v: &Value) {
+    let g = super::schema::check_message("gateway_to_service", v);
+    let o = super::schema::check_message("operator_to_service", v);
+    assert!(g.is_ok() || o.is_ok(), "{g:?} {o:?}");
+    send(ws, v).await;
+}
+
 pub async fn send(ws: &mut Ws, v: &Value) {
     ws.send(Message::Text(v.to_string().into())).await.unwrap();
 }
@@ -175,7 +184,12 @@ pub async fn recv(ws: &mut Ws) -> Value {
             .expect("socket open")
             .expect("no socket error");
         match m {
-            Message::Text(t) => return serde_json::from_str(t.as_str()).unwrap(),
+            Message::Text(t) => {
+                let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                // Every message the service sends is one the committed schema describes.
+                super::schema::assert_from_service(&v);
+                return v;
+            }
             Message::Close(c) => panic!("socket closed: {c:?}"),
             _ => continue,
         }
