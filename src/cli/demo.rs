@@ -217,6 +217,7 @@ async fn demo(
     speed: f64,
     once: bool,
 ) -> Result<(), Box<dyn std::error::Error>> {
+    let stop = crate::http::StopSignal::install()?;
     let server = Server::start(cfg.clone()).await?;
     let admin = server
         .admin_token
@@ -334,7 +335,7 @@ async fn demo(
     };
     tokio::select! {
         _ = replay => {},
-        _ = crate::http::stop_signal() => {},
+        _ = stop.wait() => {},
     }
     println!("stopping");
     server.shutdown().await;

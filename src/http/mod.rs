@@ -184,6 +184,8 @@ pub enum StartError {
         addr: String,
         source: std::io::Error,
     },
+    #[error("installing the Ctrl-C/SIGTERM handlers: {0}")]
+    Signals(std::io::Error),
 }
 
 impl Server {
@@ -262,36 +264,55 @@ impl Server {
     }
 }
 
-/// Waits for Ctrl-C or SIGTERM.
-pub async fn stop_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
+/// Ctrl-C and SIGTERM, with their handlers installed when this is made: a signal that arrives
+/// after [`StopSignal::install`] and before [`StopSignal::wait`] is not lost (nor does it kill the
+/// process with the default action, as it would before installation).
+pub struct StopSignal {
     #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
+    term: tokio::signal::unix::Signal,
+    #[cfg(unix)]
+    int: tokio::signal::unix::Signal,
+}
+
+impl StopSignal {
+    /// Installs the handlers (call inside the runtime).
+    pub fn install() -> std::io::Result<StopSignal> {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            Ok(StopSignal {
+                term: signal(SignalKind::terminate())?,
+                int: signal(SignalKind::interrupt())?,
+            })
         }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {},
-        _ = term => {},
+        #[cfg(not(unix))]
+        Ok(StopSignal {})
+    }
+
+    /// Waits for either signal.
+    pub async fn wait(mut self) {
+        #[cfg(unix)]
+        tokio::select! {
+            _ = self.term.recv() => {},
+            _ = self.int.recv() => {},
+        }
+        #[cfg(not(unix))]
+        {
+            let _ = tokio::signal::ctrl_c().await;
+        }
     }
 }
 
 /// Runs `posetrack serve` until Ctrl-C or SIGTERM.
 pub async fn serve(cfg: ServerConfig) -> Result<(), StartError> {
+    // Before anything is printed: whoever reads "listening" may send SIGTERM at once.
+    let stop = StopSignal::install().map_err(StartError::Signals)?;
     let server = Server::start(cfg).await?;
     if let Some(t) = &server.admin_token {
         println!("Created the first admin token (shown only this once; keep it):\n{t}");
     }
     println!("posetrack listening on http://{}", server.addr);
-    stop_signal().await;
+    stop.wait().await;
     tracing::info!("stopping");
     server.shutdown().await;
     Ok(())
