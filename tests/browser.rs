@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::server::{TestServer, upload_bvh, wait_for_job};
+use common::server::{TestServer, train, upload_bvh};
 use common::{data_dir, data_file};
 use posetrack::core::sensors::NoisePreset;
 use posetrack::protocols::{LoadOptions, Protocol, load_session};
@@ -70,16 +70,9 @@ async fn node(script: &str, env: &[(&str, String)]) -> Value {
     v
 }
 
-async fn train(s: &TestServer, sid: i64, ids: &[i64]) {
-    let (st, job) = s
-        .post(
-            &format!("/api/v1/subjects/{sid}/models"),
-            &s.admin,
-            &json!({"session_ids": ids}),
-        )
-        .await;
-    assert_eq!(st, 202, "{job}");
-    let job = wait_for_job(s, &s.admin, job["id"].as_i64().unwrap()).await;
+/// Trains a model on the sessions and checks the job finished.
+async fn train_on(s: &TestServer, sid: i64, ids: &[i64]) {
+    let job = train(s, &s.admin, sid, &json!({"session_ids": ids})).await;
     assert_eq!(job["status"], json!("done"), "{job}");
 }
 
@@ -96,7 +89,7 @@ async fn dashboard_in_a_real_browser() {
     let split = &Protocol::A.splits(&data_dir())[0];
     let train_ids = upload_bvh(&s, &s.admin, sid, &split.train).await;
     let test_ids = upload_bvh(&s, &s.admin, sid, &split.test[..3]).await;
-    train(&s, sid, &train_ids).await;
+    train_on(&s, sid, &train_ids).await;
     let (st, ev) = s
         .post(
             "/api/v1/evaluations",
@@ -168,7 +161,7 @@ async fn dashboard_frame_rate_with_20_subjects_at_100_hz() {
             .await;
         let sid = subj["id"].as_i64().unwrap();
         let ids = upload_bvh(&s, &s.admin, sid, &files).await;
-        train(&s, sid, &ids).await;
+        train_on(&s, sid, &ids).await;
         subjects.push(sid);
     }
     let walk = load_session(

@@ -4,9 +4,7 @@
 
 mod common;
 
-use common::server::{
-    TestServer, Ws, close_code, recv, send, send_valid, upload_bvh, wait_for_job,
-};
+use common::server::{TestServer, Ws, close_code, recv, send, send_valid, train, upload_bvh};
 use common::{data_dir, data_file};
 use posetrack::core::model::TranslationModel;
 use posetrack::core::sensors::NoisePreset;
@@ -29,14 +27,7 @@ async fn trained_subject(s: &TestServer, trials: &[&str]) -> (i64, Vec<std::path
         .map(|n| data_file(&format!("{S16}/{n}.bvh")))
         .collect();
     let ids = upload_bvh(s, &s.admin, sid, &files).await;
-    let (_, job) = s
-        .post(
-            &format!("/api/v1/subjects/{sid}/models"),
-            &s.admin,
-            &json!({"session_ids": ids}),
-        )
-        .await;
-    let job = wait_for_job(s, &s.admin, job["id"].as_i64().unwrap()).await;
+    let job = train(s, &s.admin, sid, &json!({"session_ids": ids})).await;
     assert_eq!(job["status"], json!("done"), "{job}");
     (sid, files)
 }
@@ -170,15 +161,13 @@ async fn protocol_a_through_the_service_matches_the_engine() {
     );
 
     // Train (the engine's defaults, seed 0), poll the job.
-    let (st, job) = s
-        .post(
-            &format!("/api/v1/subjects/{sid}/models"),
-            &analyst,
-            &json!({"session_ids": train_ids, "seed": 0}),
-        )
-        .await;
-    assert_eq!(st, 202, "{job}");
-    let job = wait_for_job(&s, &analyst, job["id"].as_i64().unwrap()).await;
+    let job = train(
+        &s,
+        &analyst,
+        sid,
+        &json!({"session_ids": train_ids, "seed": 0}),
+    )
+    .await;
     assert_eq!(job["status"], json!("done"), "{job}");
     assert_eq!(job["model_version"], json!(1));
     let (st, model) = s
@@ -452,15 +441,13 @@ async fn protocol_a_through_the_service_matches_the_engine() {
     assert_eq!(close_code(&mut gw).await.0, 4410);
 
     // A second model version; activation chooses what live tracking uses.
-    let (st, job2) = s
-        .post(
-            &format!("/api/v1/subjects/{sid}/models"),
-            &analyst,
-            &json!({"session_ids": train_ids[..6], "clusters": 5}),
-        )
-        .await;
-    assert_eq!(st, 202, "{job2}");
-    let job2 = wait_for_job(&s, &analyst, job2["id"].as_i64().unwrap()).await;
+    let job2 = train(
+        &s,
+        &analyst,
+        sid,
+        &json!({"session_ids": train_ids[..6], "clusters": 5}),
+    )
+    .await;
     assert_eq!(job2["model_version"], json!(2), "{job2}");
     let (_, models) = s
         .get(&format!("/api/v1/subjects/{sid}/models"), &operator)
@@ -1002,15 +989,7 @@ async fn concurrent_uploads_and_training_all_succeed() {
         tasks.push(tokio::spawn(async move {
             if k % 2 == 0 {
                 let ids = upload_bvh(&s, &s.admin, sid, &files).await;
-                let (st, job) = s
-                    .post(
-                        &format!("/api/v1/subjects/{sid}/models"),
-                        &s.admin,
-                        &json!({"session_ids": ids}),
-                    )
-                    .await;
-                assert_eq!(st, 202, "{job}");
-                let job = wait_for_job(&s, &s.admin, job["id"].as_i64().unwrap()).await;
+                let job = train(&s, &s.admin, sid, &json!({"session_ids": ids})).await;
                 assert_eq!(job["status"], json!("done"), "{job}");
             } else {
                 for _ in 0..3 {

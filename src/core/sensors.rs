@@ -122,6 +122,20 @@ pub enum SensorError {
     FrameTime(f64),
 }
 
+impl SensorError {
+    /// The sensor option at fault (`devices`, `heading_device`); `None` when the motion itself is
+    /// (too short, a bad frame time).
+    pub fn field(&self) -> Option<&'static str> {
+        match self {
+            SensorError::UnknownSegment(_) | SensorError::NoDevices | SensorError::Duplicate(_) => {
+                Some("devices")
+            }
+            SensorError::HeadingDevice(_) => Some("heading_device"),
+            SensorError::TooShort(_) | SensorError::FrameTime(_) => None,
+        }
+    }
+}
+
 fn resolve_segment(skeleton: &Skeleton, name: &str) -> Option<usize> {
     skeleton
         .index_of(name)

@@ -86,6 +86,20 @@ pub enum TrackError {
     Config(String),
 }
 
+impl TrackError {
+    /// The offending field of the sample (`t`, `orientations`, `orientations[3]`, `heading`), or
+    /// `config` for the tracker's own configuration.
+    pub fn field(&self) -> String {
+        match self {
+            TrackError::NonFiniteTime(_) | TrackError::TimeNotIncreasing { .. } => "t".into(),
+            TrackError::DeviceCount { .. } => "orientations".into(),
+            TrackError::BadOrientation(i) => format!("orientations[{i}]"),
+            TrackError::BadHeading(_) => "heading".into(),
+            TrackError::Config(_) => "config".into(),
+        }
+    }
+}
+
 /// A live tracker for one subject.
 #[derive(Clone, Debug)]
 pub struct Tracker {

@@ -109,5 +109,14 @@ impl From<StoreError> for ApiError {
     }
 }
 
+/// The field serde names in a message such as "unknown field `x`" or "missing field `x`".
+pub fn serde_error_field(msg: &str) -> Option<&str> {
+    if msg.contains("field") {
+        msg.split('`').nth(1)
+    } else {
+        None
+    }
+}
+
 /// Result of a handler.
 pub type ApiResult<T> = Result<T, ApiError>;

@@ -9,7 +9,7 @@ use crate::formats::csv::session_to_csv;
 use crate::formats::json::session_from_json;
 use crate::service::AppState;
 use crate::service::ingest::{self, MocapOptions};
-use crate::storage::{NewSession, Role, SessionRow};
+use crate::storage::{NewSession, Role};
 use axum::Json;
 use axum::body::Body;
 use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
@@ -19,44 +19,8 @@ use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use utoipa::ToSchema;
 
-/// A session's summary (the frames are downloaded separately).
-#[derive(Debug, Serialize, ToSchema)]
-pub struct SessionSummary {
-    pub id: i64,
-    pub subject_id: i64,
-    pub name: String,
-    /// `json`, `csv`, `bvh` or `asf_amc`.
-    pub source: String,
-    pub frames: i64,
-    pub duration_s: f64,
-    pub devices: Vec<String>,
-    /// Horizontal distance travelled by the optical position; null without ground truth.
-    pub distance_m: Option<f64>,
-    pub has_ground_truth: bool,
-    pub has_acceleration: bool,
-    /// SHA-256 of the stored session JSON.
-    pub digest: String,
-    pub created_at: i64,
-}
-
-impl From<SessionRow> for SessionSummary {
-    fn from(r: SessionRow) -> Self {
-        SessionSummary {
-            id: r.id,
-            subject_id: r.subject_id,
-            name: r.name,
-            source: r.source,
-            frames: r.frames,
-            duration_s: r.duration_s,
-            devices: r.devices,
-            distance_m: r.distance_m,
-            has_ground_truth: r.has_ground_truth,
-            has_acceleration: r.has_acceleration,
-            digest: r.digest,
-            created_at: r.created_at,
-        }
-    }
-}
+/// A session's summary: the stored row (see [`SessionRow`]).
+pub use crate::storage::SessionRow as SessionSummary;
 
 /// What an upload stored.
 #[derive(Debug, Serialize, ToSchema)]
@@ -288,9 +252,7 @@ pub async fn upload_session(
     tracing::info!(subject = id, n = rows.len(), "sessions stored");
     Ok((
         StatusCode::CREATED,
-        Json(SessionsCreated {
-            sessions: rows.into_iter().map(Into::into).collect(),
-        }),
+        Json(SessionsCreated { sessions: rows }),
     ))
 }
 
@@ -305,15 +267,7 @@ pub async fn list_sessions(
     Path(id): Path<i64>,
 ) -> ApiResult<Json<Vec<SessionSummary>>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
-    Ok(Json(
-        state
-            .store
-            .sessions(id)
-            .await?
-            .into_iter()
-            .map(Into::into)
-            .collect(),
-    ))
+    Ok(Json(state.store.sessions(id).await?))
 }
 
 #[utoipa::path(get, path = "/api/v1/subjects/{id}/sessions/{session_id}", tag = "sessions",
@@ -327,7 +281,7 @@ pub async fn get_session(
     Path((id, sid)): Path<(i64, i64)>,
 ) -> ApiResult<Json<SessionSummary>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
-    Ok(Json(state.store.session(id, sid).await?.into()))
+    Ok(Json(state.store.session(id, sid).await?))
 }
 
 /// `format=json` (default) or `csv`.

@@ -31,18 +31,17 @@ pub struct Subject {
     pub updated_at: i64,
 }
 
-impl Subject {
-    pub async fn from_row(state: &AppState, r: SubjectRow) -> ApiResult<Subject> {
-        let active = state.store.active_version(r.id).await?;
-        Ok(Subject {
+impl From<SubjectRow> for Subject {
+    fn from(r: SubjectRow) -> Subject {
+        Subject {
             id: r.id,
             name: r.name,
             metadata: r.metadata,
             segment_lengths: r.segment_lengths,
-            active_model_version: active,
+            active_model_version: r.active_version,
             created_at: r.created_at,
             updated_at: r.updated_at,
-        })
+        }
     }
 }
 
@@ -112,11 +111,7 @@ fn check_lengths(v: &serde_json::Value) -> ApiResult<()> {
 pub fn parse_body<T: serde::de::DeserializeOwned>(body: &[u8]) -> ApiResult<T> {
     serde_json::from_slice(body).map_err(|e| {
         let msg = e.to_string();
-        // serde names the field in "unknown field `x`" / "missing field `x`".
-        let field = msg
-            .split('`')
-            .nth(1)
-            .filter(|_| msg.contains("field"))
+        let field = super::error::serde_error_field(&msg)
             .unwrap_or("body")
             .to_string();
         ApiError::invalid(field, format!("request body: {msg}"))
@@ -145,10 +140,7 @@ pub async fn create_subject(
         .store
         .create_subject(req.name.trim(), &metadata, req.segment_lengths.as_ref())
         .await?;
-    Ok((
-        StatusCode::CREATED,
-        Json(Subject::from_row(&state, row).await?),
-    ))
+    Ok((StatusCode::CREATED, Json(Subject::from(row))))
 }
 
 #[utoipa::path(get, path = "/api/v1/subjects", tag = "subjects",
@@ -160,11 +152,8 @@ pub async fn list_subjects(
     auth: Auth,
 ) -> ApiResult<Json<Vec<Subject>>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
-    let mut out = Vec::new();
-    for r in state.store.subjects().await? {
-        out.push(Subject::from_row(&state, r).await?);
-    }
-    Ok(Json(out))
+    let rows = state.store.subjects().await?;
+    Ok(Json(rows.into_iter().map(Subject::from).collect()))
 }
 
 #[utoipa::path(get, path = "/api/v1/subjects/{id}", tag = "subjects",
@@ -179,7 +168,7 @@ pub async fn get_subject(
 ) -> ApiResult<Json<Subject>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
     let r = state.store.subject(id).await?;
-    Ok(Json(Subject::from_row(&state, r).await?))
+    Ok(Json(Subject::from(r)))
 }
 
 #[utoipa::path(patch, path = "/api/v1/subjects/{id}", tag = "subjects",
@@ -215,7 +204,7 @@ pub async fn update_subject(
             req.segment_lengths.as_ref().map(|o| o.as_ref()),
         )
         .await?;
-    Ok(Json(Subject::from_row(&state, r).await?))
+    Ok(Json(Subject::from(r)))
 }
 
 /// `?force=true` deletes a subject that has models.

@@ -3,9 +3,9 @@
 //! The message formats and close codes are documented in the README ("Gateway WebSocket").
 
 use super::auth::Auth;
-use super::error::{ApiResult, ErrorBody};
+use super::error::{ApiResult, ErrorBody, serde_error_field};
 use crate::core::session::Orientation;
-use crate::core::tracker::{Sample, TrackError, Tracker, TrackerConfig};
+use crate::core::tracker::{Sample, Tracker, TrackerConfig};
 use crate::service::live::{Position, StreamCore};
 use crate::service::{AppState, new_stream_id};
 use crate::storage::{Role, TokenInfo};
@@ -122,15 +122,6 @@ struct SampleMsg {
     orientations: Vec<Orientation>,
     #[serde(default)]
     heading: Option<f64>,
-}
-
-fn serde_field(msg: &str) -> String {
-    if msg.contains("field")
-        && let Some(f) = msg.split('`').nth(1)
-    {
-        return f.to_string();
-    }
-    String::new()
 }
 
 /// Opens or resumes the stream named by the first message.
@@ -283,11 +274,6 @@ async fn first(
     }
 }
 
-fn track_error_field(e: &TrackError) -> String {
-    let s = e.to_string();
-    s.split(':').next().unwrap_or("").to_string()
-}
-
 fn error_msg(code: &str, message: String, field: String, index: Option<usize>) -> Value {
     let mut v = json!({"type": "error", "code": code, "message": message, "field": field});
     if let Some(i) = index {
@@ -308,7 +294,7 @@ fn estimate_json(p: &Position) -> Value {
 fn step_samples(
     stream: &Mutex<StreamCore>,
     generation: u64,
-    samples: &[Value],
+    samples: Vec<Value>,
     batch: bool,
 ) -> Result<(Vec<Position>, Vec<Value>), Closing> {
     let mut core = stream.lock().expect("stream lock");
@@ -320,20 +306,19 @@ fn step_samples(
     }
     let mut out = Vec::with_capacity(samples.len());
     let mut errors = Vec::new();
-    for (i, v) in samples.iter().enumerate() {
+    for (i, mut v) in samples.into_iter().enumerate() {
         let index = batch.then_some(i);
-        let mut obj = v.clone();
-        if let Some(o) = obj.as_object_mut() {
+        if let Some(o) = v.as_object_mut() {
             o.remove("type");
         }
-        let s: SampleMsg = match serde_json::from_value(obj) {
+        let s: SampleMsg = match serde_json::from_value(v) {
             Ok(s) => s,
             Err(e) => {
                 let m = e.to_string();
                 errors.push(error_msg(
                     "bad_sample",
                     format!("sample: {m}"),
-                    serde_field(&m),
+                    serde_error_field(&m).unwrap_or("").to_string(),
                     index,
                 ));
                 continue;
@@ -348,7 +333,7 @@ fn step_samples(
             Err(e) => errors.push(error_msg(
                 "bad_sample",
                 format!("sample: {e}"),
-                track_error_field(&e),
+                e.field(),
                 index,
             )),
         }
@@ -450,11 +435,13 @@ async fn connection(state: Arc<AppState>, info: TokenInfo, mut socket: WebSocket
                 continue;
             }
         };
-        let (samples, batch): (Vec<Value>, bool) = match v.get("type").and_then(Value::as_str) {
+        let mut v = v;
+        let kind = v.get("type").and_then(Value::as_str).map(str::to_owned);
+        let (samples, batch): (Vec<Value>, bool) = match kind.as_deref() {
             Some("sample") => (vec![v], false),
-            Some("samples") => match v.get("samples").and_then(Value::as_array) {
-                Some(a) => (a.clone(), true),
-                None => {
+            Some("samples") => match v.get_mut("samples").map(Value::take) {
+                Some(Value::Array(a)) => (a, true),
+                _ => {
                     let m = error_msg(
                         "bad_message",
                         "samples: expected an array of samples".into(),
@@ -503,7 +490,7 @@ async fn connection(state: Arc<AppState>, info: TokenInfo, mut socket: WebSocket
                 break;
             }
         };
-        let (positions, errors) = match step_samples(&stream, generation, &samples, batch) {
+        let (positions, errors) = match step_samples(&stream, generation, samples, batch) {
             Ok(r) => r,
             Err(c) => {
                 close_with(&mut socket, c).await;

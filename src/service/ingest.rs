@@ -2,7 +2,9 @@
 //! mocap (BVH, ASF + AMC) through virtual sensors. Errors name the field and, for frames, the
 //! frame index; nothing is stored until every session of an upload is valid.
 
-use crate::core::sensors::{NoisePreset, OrientationForm, VirtualSensorSpec, synthesize};
+use crate::core::sensors::{
+    NoisePreset, OrientationForm, SensorError, VirtualSensorSpec, synthesize,
+};
 use crate::core::session::CaptureSession;
 use crate::formats::asf_amc::{AsfOptions, parse_amc, parse_asf};
 use crate::formats::bvh::{BvhOptions, parse_bvh};
@@ -83,20 +85,10 @@ fn stem(file: &str) -> String {
         .unwrap_or_else(|| file.to_string())
 }
 
-fn sensor_error(file: &str, e: impl std::fmt::Display) -> ApiError {
-    let msg = e.to_string();
-    let field = msg
-        .split(':')
-        .next()
-        .unwrap_or("devices")
-        .trim()
-        .to_string();
-    let field = if field.contains(' ') {
-        "devices".to_string()
-    } else {
-        field
-    };
-    ApiError::invalid(field, format!("{file}: {msg}")).with("file", file)
+fn sensor_error(file: &str, e: SensorError) -> ApiError {
+    // A problem of the motion itself is reported on the sensor options, as the upload's request.
+    let field = e.field().unwrap_or("devices");
+    ApiError::invalid(field, format!("{file}: {e}")).with("file", file)
 }
 
 /// A BVH upload through virtual sensors.

@@ -104,24 +104,30 @@ pub struct SubjectRow {
     pub name: String,
     pub metadata: serde_json::Value,
     pub segment_lengths: Option<serde_json::Value>,
+    /// The version live tracking uses: the chosen one, else the newest; `None` without models.
     pub active_version: Option<i64>,
     pub created_at: i64,
     pub updated_at: i64,
 }
 
-/// A stored capture session without its frames.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+// A stored capture session without its frames; the API returns it as is.
+/// A session's summary (the frames are downloaded separately).
+#[derive(Clone, Debug, PartialEq, Serialize, utoipa::ToSchema)]
+#[schema(as = SessionSummary)]
 pub struct SessionRow {
     pub id: i64,
     pub subject_id: i64,
     pub name: String,
+    /// `json`, `csv`, `bvh` or `asf_amc`.
     pub source: String,
     pub frames: i64,
     pub duration_s: f64,
     pub devices: Vec<String>,
+    /// Horizontal distance travelled by the optical position; null without ground truth.
     pub distance_m: Option<f64>,
     pub has_ground_truth: bool,
     pub has_acceleration: bool,
+    /// SHA-256 of the stored session JSON.
     pub digest: String,
     pub created_at: i64,
 }
@@ -340,8 +346,9 @@ impl Store {
         })
     }
 
-    const SUBJECT_COLS: &'static str =
-        "id, name, metadata, segment_lengths, active_version, created_at, updated_at";
+    const SUBJECT_COLS: &'static str = "id, name, metadata, segment_lengths, \
+         COALESCE(active_version, (SELECT MAX(version) FROM models m WHERE m.subject_id = subjects.id)), \
+         created_at, updated_at";
 
     pub async fn create_subject(
         &self,
@@ -694,16 +701,7 @@ impl Store {
 
     /// The version live tracking uses: the chosen one, else the newest. `None` without models.
     pub async fn active_version(&self, subject_id: i64) -> Result<Option<i64>> {
-        let s = self.subject(subject_id).await?;
-        if let Some(v) = s.active_version {
-            return Ok(Some(v));
-        }
-        Ok(
-            sqlx::query_scalar("SELECT MAX(version) FROM models WHERE subject_id = ?")
-                .bind(subject_id)
-                .fetch_one(&self.pool)
-                .await?,
-        )
+        Ok(self.subject(subject_id).await?.active_version)
     }
 
     /// Chooses the version live tracking uses.

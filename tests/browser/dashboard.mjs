@@ -21,25 +21,10 @@
 //   e. no request of the page leaves BASE_URL's origin
 // and prints one JSON line {"ok": true, ...}.
 
-import { launchChromium } from './chromium.mjs';
+import { Failure, env, fail, launchChromium } from './common.mjs';
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
-
-class Failure extends Error {}
-
-function fail(msg) {
-  throw new Failure(msg);
-}
-
-function env(name, fallback) {
-  const v = process.env[name];
-  if (v === undefined || v === '') {
-    if (fallback === undefined) fail(`the environment variable ${name} is required`);
-    return fallback;
-  }
-  return v;
-}
 
 const WAIT_MS = 15000;
 
@@ -81,7 +66,7 @@ async function main(state) {
   fs.mkdirSync(shotDir, { recursive: true });
   state.shotDir = shotDir;
   const shot = (name) => path.join(shotDir, name);
-  const browser = await launchChromium(fail);
+  const browser = await launchChromium();
   state.browser = browser;
   const context = await browser.newContext({ viewport: { width: 1440, height: 900 } });
 

@@ -13,24 +13,9 @@
 //   {"ok": true, "fps": ..., "latency_p50_ms": ..., "latency_p95_ms": ..., "messages_per_s": ..., "subjects": N}
 // and exits 1 when fewer than MIN_SUBJECTS markers were seen.
 
-import { launchChromium } from './chromium.mjs';
+import { Failure, env, fail, launchChromium } from './common.mjs';
 import fs from 'node:fs';
 import path from 'node:path';
-
-class Failure extends Error {}
-
-function fail(msg) {
-  throw new Failure(msg);
-}
-
-function env(name, fallback) {
-  const v = process.env[name];
-  if (v === undefined || v === '') {
-    if (fallback === undefined) fail(`the environment variable ${name} is required`);
-    return fallback;
-  }
-  return v;
-}
 
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
@@ -43,7 +28,7 @@ async function main(state) {
   if (!(durationS > 0)) fail(`DURATION_S must be a positive number, not ${process.env.DURATION_S}`);
   fs.mkdirSync(shotDir, { recursive: true });
   state.shotDir = shotDir;
-  const browser = await launchChromium(fail);
+  const browser = await launchChromium();
   state.browser = browser;
   const context = await browser.newContext({ viewport: { width: 1440, height: 900 } });
   await context.addInitScript((t) => {

@@ -268,3 +268,13 @@ pub async fn wait_for_job(s: &TestServer, token: &str, job: i64) -> Value {
     }
     panic!("job {job} did not finish in 2 minutes");
 }
+
+/// Starts a training job (`body`: session ids and parameters), checks the 202 and waits for the
+/// job to end; returns the finished job.
+pub async fn train(s: &TestServer, token: &str, subject: i64, body: &Value) -> Value {
+    let (st, job) = s
+        .post(&format!("/api/v1/subjects/{subject}/models"), token, body)
+        .await;
+    assert_eq!(st, 202, "{job}");
+    wait_for_job(s, token, job["id"].as_i64().unwrap()).await
+}
