@@ -38,6 +38,7 @@ async fn run() {
         db: dir.join("posetrack.db"),
         bind: "127.0.0.1:0".into(),
         static_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),
+        metrics_token: None,
     })
     .await
     .unwrap();

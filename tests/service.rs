@@ -838,14 +838,40 @@ async fn streams_survive_bad_samples_and_a_restart() {
     let r = recv(&mut gw).await;
     assert_eq!(r["resumed"], json!(true), "{r}");
     assert_eq!(r["next_seq"], json!(12));
-    // After a restart the first sample only sets the posture reference, at the stored position.
+    assert_eq!(r["durable_seq"], json!(11), "a graceful stop stores everything");
+    // After a restart the stream continues from its checkpoint exactly as if never cut: the
+    // estimate equals an uninterrupted tracker's on the same samples.
     let mut m = sample_json(&trial.frames[12]);
     m["type"] = json!("sample");
     send(&mut gw, &m).await;
     let e = recv(&mut gw).await;
     assert_eq!(e["seq"], json!(12));
-    assert_eq!(e["x"], last["x"]);
-    assert_eq!(e["cluster"], Value::Null);
+    let body = s2
+        .req(
+            reqwest::Method::GET,
+            &format!("/api/v1/subjects/{sid}/models/1/download"),
+            &admin,
+        )
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let model = TranslationModel::from_json(&body).unwrap();
+    let mut t = Tracker::new(&model, TrackerConfig::at(&model, [0.0; 3])).unwrap();
+    let mut want = None;
+    for f in trial.frames[..10].iter().chain(&trial.frames[10..13]) {
+        want = Some(
+            t.step(&Sample {
+                t: f.t,
+                orientations: &f.orientations,
+                heading: f.heading,
+            })
+            .unwrap(),
+        );
+    }
+    assert_estimate(&e, &want.unwrap(), 12);
     let (_, track) = s2
         .get(&format!("/api/v1/subjects/{sid}/track"), &admin)
         .await;
@@ -1090,7 +1116,7 @@ async fn the_committed_openapi_document_is_current() {
 fn the_websocket_schema_rejects_what_it_does_not_describe() {
     use common::schema::check_message;
     let est = json!({"type": "estimate", "seq": 3, "t": 0.1, "x": 1.0, "y": 2.0, "z": 0.9,
-                     "heading": 0.5, "cluster": 7, "gap": false});
+                     "heading": 0.5, "cluster": 7, "gap": false, "durable_seq": 2});
     assert!(check_message("service_to_gateway", &est).is_ok());
     let mut missing = est.clone();
     missing.as_object_mut().unwrap().remove("gap");

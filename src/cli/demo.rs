@@ -204,6 +204,7 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
         db,
         bind: a.bind.clone(),
         static_dir: a.static_dir.clone().unwrap_or_else(default_static_dir),
+        metrics_token: None,
     };
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()

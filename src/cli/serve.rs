@@ -17,6 +17,9 @@ pub struct ServeArgs {
     /// Directory of the web pages served at `/` (default `./static`, else the source tree's).
     #[arg(long, env = "POSETRACK_STATIC")]
     pub static_dir: Option<PathBuf>,
+    /// A bearer secret that may read `/metrics` besides admin tokens (for a Prometheus scraper).
+    #[arg(long, env = "POSETRACK_METRICS_TOKEN", hide_env_values = true)]
+    pub metrics_token: Option<String>,
 }
 
 /// `posetrack token ...`.
@@ -65,6 +68,7 @@ pub fn serve(a: ServeArgs) -> Result<(), Box<dyn std::error::Error>> {
         db: a.db,
         bind: a.bind,
         static_dir: a.static_dir.unwrap_or_else(default_static_dir),
+        metrics_token: a.metrics_token,
     };
     runtime()?.block_on(crate::http::serve(cfg))?;
     Ok(())
@@ -78,10 +82,16 @@ pub fn token(c: TokenCommand) -> Result<(), Box<dyn std::error::Error>> {
                 return Err("--subject is only for gateway tokens".into());
             }
             let token = runtime()?.block_on(async {
-                let store = Store::open(&a.db).await?;
-                let t =
-                    crate::service::create_token(&store, a.role, &a.subjects, a.label.as_deref())
-                        .await;
+                let store = Store::open(&a.db).await.map_err(|e| e.to_string())?;
+                let t = crate::service::create_token(
+                    &store,
+                    a.role,
+                    &a.subjects,
+                    a.label.as_deref(),
+                    None,
+                )
+                .await
+                .map_err(|e| e.to_string());
                 store.close().await;
                 t
             })?;

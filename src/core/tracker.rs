@@ -100,6 +100,20 @@ impl TrackError {
     }
 }
 
+/// Everything a tracker carries from one sample to the next, for a checkpoint: a tracker
+/// restored from it (on the same model and configuration) answers the following samples exactly
+/// as the original would have, to the last bit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrackerState {
+    pub position: [f64; 3],
+    pub heading_offset: f64,
+    /// Time of the previous sample; `None` before the first.
+    pub prev_t: Option<f64>,
+    pub prev_heading: f64,
+    /// Posture vector of the previous sample (the model's input dimension).
+    pub prev: Vec<f64>,
+}
+
 /// A live tracker for one subject.
 #[derive(Clone, Debug)]
 pub struct Tracker {
@@ -176,6 +190,43 @@ impl Tracker {
             diff: vec![0.0; dim],
             phi: vec![0.0; d],
         })
+    }
+
+    /// The state to checkpoint (see [`TrackerState`]).
+    pub fn state(&self) -> TrackerState {
+        TrackerState {
+            position: self.position,
+            heading_offset: self.heading_offset,
+            prev_t: self.started.then_some(self.prev_t),
+            prev_heading: self.prev_heading,
+            prev: self.prev.clone(),
+        }
+    }
+
+    /// Continues from a checkpoint taken of a tracker on the same model. Refuses a state of
+    /// another dimension or with non-finite numbers (the tracker is then unchanged).
+    pub fn restore(&mut self, s: &TrackerState) -> Result<(), TrackError> {
+        if s.prev.len() != self.dim {
+            return Err(TrackError::Config(format!(
+                "checkpoint: posture of {} values, the model takes {}",
+                s.prev.len(),
+                self.dim
+            )));
+        }
+        let finite = s.position.iter().chain(&s.prev).all(|v| v.is_finite())
+            && s.heading_offset.is_finite()
+            && s.prev_heading.is_finite()
+            && s.prev_t.is_none_or(f64::is_finite);
+        if !finite {
+            return Err(TrackError::Config("checkpoint: non-finite value".into()));
+        }
+        self.position = s.position;
+        self.heading_offset = s.heading_offset;
+        self.started = s.prev_t.is_some();
+        self.prev_t = s.prev_t.unwrap_or(f64::NAN);
+        self.prev_heading = s.prev_heading;
+        self.prev.copy_from_slice(&s.prev);
+        Ok(())
     }
 
     /// The current position estimate.

@@ -10,32 +10,42 @@ use axum::http::request::Parts;
 use std::sync::Arc;
 
 /// The caller's token.
-#[derive(Clone, Debug)]
-pub struct Auth(pub TokenInfo);
+#[derive(Clone)]
+pub struct Auth {
+    pub info: TokenInfo,
+    /// The secret as presented (kept in memory for this request only: idempotency records seal
+    /// token secrets with a key derived from it).
+    pub bearer: String,
+}
+
+impl std::fmt::Debug for Auth {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Auth").field("info", &self.info).finish_non_exhaustive()
+    }
+}
 
 impl Auth {
     /// Admin always passes; otherwise the role must be one of `roles`.
     pub fn require(&self, roles: &[Role]) -> Result<&TokenInfo, ApiError> {
-        if self.0.role == Role::Admin || roles.contains(&self.0.role) {
-            Ok(&self.0)
+        if self.info.role == Role::Admin || roles.contains(&self.info.role) {
+            Ok(&self.info)
         } else {
             let names: Vec<&str> = roles.iter().map(|r| r.as_str()).collect();
             Err(ApiError::forbidden(format!(
                 "a {} token cannot do this; it needs admin or {}",
-                self.0.role.as_str(),
+                self.info.role.as_str(),
                 names.join(" or ")
             ))
-            .with("role", self.0.role.as_str()))
+            .with("role", self.info.role.as_str()))
         }
     }
 }
 
 fn query_token(parts: &Parts) -> Option<String> {
     let q = parts.uri.query()?;
-    q.split('&').find_map(|kv| {
-        let (k, v) = kv.split_once('=')?;
-        (k == "token").then(|| v.to_string())
-    })
+    form_urlencoded::parse(q.as_bytes())
+        .find(|(k, _)| k == "token")
+        .map(|(_, v)| v.into_owned())
 }
 
 impl FromRequestParts<Arc<AppState>> for Auth {
@@ -71,7 +81,10 @@ impl FromRequestParts<Arc<AppState>> for Auth {
             ));
         };
         match state.store.token_by_hash(&token_hash(&token)).await? {
-            Some(info) => Ok(Auth(info)),
+            Some(info) => Ok(Auth {
+                info,
+                bearer: token,
+            }),
             None => Err(ApiError::unauthorized("the token is not valid")),
         }
     }

@@ -1,21 +1,23 @@
 //! Evaluations of a model version on sessions with ground truth, against double integration.
 
 use super::auth::Auth;
-use super::error::{ApiError, ApiResult, ErrorBody};
-use super::subjects::parse_body;
+use super::error::{ApiResult, ErrorBody};
+use super::extract::{ApiJsonRaw, ApiPath};
+use super::idem;
 use crate::service::AppState;
-use crate::service::analysis::{self, EvaluationResult};
+use crate::service::analysis::{self, EvaluationInput};
+use crate::service::error::ServiceResult;
+use crate::service::idempotency::Answer;
 use crate::storage::{EvaluationRow, Role};
 use axum::Json;
-use axum::extract::{Path, State};
-use axum::http::StatusCode;
+use axum::extract::State;
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::Response;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use utoipa::ToSchema;
 
-/// Default and largest number of points kept per curve.
-pub const DEFAULT_MAX_POINTS: usize = 1000;
-const LIMIT_MAX_POINTS: usize = 100_000;
+pub use crate::service::analysis::DEFAULT_MAX_POINTS;
 
 /// An evaluation to run.
 #[derive(Debug, Deserialize, Serialize, ToSchema)]
@@ -24,9 +26,12 @@ pub struct EvaluationRequest {
     pub subject_id: i64,
     /// Default: the active version.
     pub model_version: Option<i64>,
-    /// Sessions of the subject with ground truth.
+    /// Sessions of the subject with ground truth: 1 to 10,000, each once.
+    #[schema(min_items = 1, max_items = 10000)]
     pub session_ids: Vec<i64>,
-    /// Points kept per curve and trajectory (default 1000, evenly thinned, ends kept).
+    /// Points kept per curve and trajectory (default 1000, evenly thinned, ends kept), 2 to
+    /// 100,000.
+    #[schema(minimum = 2, maximum = 100000)]
     pub max_points: Option<usize>,
 }
 
@@ -82,62 +87,48 @@ fn evaluation_of(r: EvaluationRow) -> Evaluation {
 
 #[utoipa::path(post, path = "/api/v1/evaluations", tag = "evaluations",
     request_body = EvaluationRequest,
+    params(("Idempotency-Key" = Option<String>, Header, description = "Makes a retry safe: the same key with the same body answers the first answer again (24 hours)")),
     responses((status = 201, body = Evaluation, description = "Run and stored; `result` is an EvaluationResult"),
               (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+              (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+              (status = 422, body = ErrorBody, description = "The Idempotency-Key was used with another request"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn create_evaluation(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    body: axum::body::Bytes,
-) -> ApiResult<(StatusCode, Json<Evaluation>)> {
+    headers: HeaderMap,
+    ApiJsonRaw(req, raw): ApiJsonRaw<EvaluationRequest>,
+) -> ApiResult<Response> {
     auth.require(&[Role::Analyst])?;
-    let mut req: EvaluationRequest = parse_body(&body)?;
-    state
-        .store
-        .subject(req.subject_id)
-        .await
-        .map_err(|e| ApiError::from(e).with("field", "subject_id"))?;
-    let version = match req.model_version {
-        Some(v) => v,
-        None => state
-            .store
-            .active_version(req.subject_id)
-            .await?
-            .ok_or_else(|| ApiError::invalid("model_version", "the subject has no model yet"))?,
+    let idem = idem::request(&headers, &auth, "POST /api/v1/evaluations", &[&raw])?;
+    let input = EvaluationInput {
+        subject_id: req.subject_id,
+        model_version: req.model_version,
+        session_ids: req.session_ids,
+        max_points: req.max_points,
     };
-    req.model_version = Some(version);
-    let max_points = req.max_points.unwrap_or(DEFAULT_MAX_POINTS);
-    if !(2..=LIMIT_MAX_POINTS).contains(&max_points) {
-        return Err(ApiError::invalid(
-            "max_points",
-            format!("max_points must be 2 to {LIMIT_MAX_POINTS}"),
-        ));
-    }
-    req.max_points = Some(max_points);
-    if req.session_ids.is_empty() {
-        return Err(ApiError::invalid(
-            "session_ids",
-            "at least one session is needed",
-        ));
-    }
-    let model = state
-        .model(req.subject_id, version)
-        .await
-        .map_err(|e| e.with("field", "model_version"))?;
-    let sessions = analysis::load_sessions(&state.store, req.subject_id, &req.session_ids).await?;
-    let pairs: Vec<(i64, _)> = req.session_ids.iter().copied().zip(sessions).collect();
-    let result: EvaluationResult =
-        tokio::task::spawn_blocking(move || analysis::evaluate(&model, &pairs, max_points))
-            .await
-            .map_err(|e| ApiError::internal(format!("evaluation task: {e}")))??;
-    let result = serde_json::to_value(&result).map_err(|e| ApiError::internal(e.to_string()))?;
-    let request = serde_json::to_value(&req).map_err(|e| ApiError::internal(e.to_string()))?;
-    let row = state
-        .store
-        .insert_evaluation(req.subject_id, version, &request, &result)
-        .await?;
-    Ok((StatusCode::CREATED, Json(evaluation_of(row))))
+    let st = &state;
+    idem::run(
+        &state,
+        idem,
+        |claim| async move {
+            let row = analysis::run_evaluation(st, input, claim.as_ref()).await?;
+            evaluation_answer(row)
+        },
+        |res, _| async move {
+            let row = st
+                .store
+                .evaluation(idem::resource_id(&res, "evaluation_id")?)
+                .await?;
+            evaluation_answer(row)
+        },
+    )
+    .await
+}
+
+fn evaluation_answer(row: EvaluationRow) -> ServiceResult<Answer> {
+    idem::answer(StatusCode::CREATED, &evaluation_of(row))
 }
 
 #[utoipa::path(get, path = "/api/v1/evaluations/{id}", tag = "evaluations",
@@ -148,7 +139,7 @@ pub async fn create_evaluation(
 pub async fn get_evaluation(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
+    ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Evaluation>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
     Ok(Json(evaluation_of(state.store.evaluation(id).await?)))
@@ -162,7 +153,7 @@ pub async fn get_evaluation(
 pub async fn list_evaluations(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
+    ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Vec<EvaluationListItem>>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
     Ok(Json(

@@ -4,6 +4,9 @@
 pub mod auth;
 pub mod error;
 pub mod evaluations;
+pub mod extract;
+pub mod idem;
+pub mod middleware;
 pub mod models;
 pub mod positions;
 pub mod sessions;
@@ -12,10 +15,12 @@ pub mod ws_gateway;
 pub mod ws_live;
 
 use crate::service::live::{LiveHub, Position};
+use crate::service::metrics::Metrics;
 use crate::service::{AppState, jobs};
-use crate::storage::{Role, Store, StoreError};
+use crate::storage::{JobStatus, Store, StoreError};
 use axum::Json;
 use axum::extract::{DefaultBodyLimit, State};
+use axum::serve::ListenerExt;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -27,7 +32,9 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 use utoipa_swagger_ui::SwaggerUi;
 
-/// Largest request body (a batch of mocap files), bytes.
+/// Largest request body (a batch of mocap files), bytes. CMU's longest BVH trials are a few tens
+/// of megabytes; half a gigabyte is a whole capture day in one request, and with one upload parsed
+/// at a time (service::ingest::HEAVY_UPLOADS) the memory it takes stays a small multiple of it.
 pub const MAX_BODY_BYTES: usize = 512 << 20;
 
 #[derive(OpenApi)]
@@ -130,12 +137,46 @@ pub fn openapi_json() -> String {
 pub fn router(state: Arc<AppState>, static_dir: PathBuf) -> axum::Router {
     let (api_router, doc) = api().split_for_parts();
     api_router
+        .route("/metrics", axum::routing::get(metrics))
         .route("/api/v1/{*rest}", axum::routing::any(no_such_route))
-        .with_state(state)
         .merge(SwaggerUi::new("/docs").url("/api/v1/openapi.json", doc))
         .fallback_service(ServeDir::new(static_dir).append_index_html_on_directories(true))
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
-        .layer(TraceLayer::new_for_http())
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            middleware::http_metrics,
+        ))
+        .layer(axum::middleware::from_fn(middleware::security_headers))
+        .layer(axum::middleware::from_fn(middleware::catch_panics))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(middleware::RedactedSpan)
+                .on_request(())
+                .on_failure(()),
+        )
+        .with_state(state)
+}
+
+/// Prometheus metrics (OpenMetrics text): an admin token, or the metrics token the server was
+/// started with (`--metrics-token`).
+async fn metrics(
+    State(state): State<Arc<AppState>>,
+    headers: axum::http::HeaderMap,
+) -> error::ApiResult<axum::response::Response> {
+    use axum::response::IntoResponse;
+    middleware::metrics_auth(&state, &headers).await?;
+    state
+        .metrics
+        .writer_queue_depth
+        .set(state.hub.writer_queue_depth() as i64);
+    Ok((
+        [(
+            axum::http::header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        state.metrics.render(),
+    )
+        .into_response())
 }
 
 /// Unknown routes under `/api/v1` answer with the API's JSON error, not the static pages' 404.
@@ -149,6 +190,20 @@ pub struct ServerConfig {
     pub db: PathBuf,
     pub bind: String,
     pub static_dir: PathBuf,
+    /// A bearer secret that may read `/metrics` (for a Prometheus scraper), besides admin tokens.
+    pub metrics_token: Option<String>,
+}
+
+impl ServerConfig {
+    /// A database and an address; the source tree's pages, no metrics token.
+    pub fn new(db: impl Into<PathBuf>, bind: impl Into<String>) -> ServerConfig {
+        ServerConfig {
+            db: db.into(),
+            bind: bind.into(),
+            static_dir: default_static_dir(),
+            metrics_token: None,
+        }
+    }
 }
 
 /// The default static directory: `./static` where it exists, else the source tree's.
@@ -165,8 +220,10 @@ pub fn default_static_dir() -> PathBuf {
 pub struct Server {
     /// The address it listens on.
     pub addr: SocketAddr,
-    /// The admin token created on first start with an empty database (shown once).
+    /// The admin token created on first start with an empty database (shown once; call
+    /// [`Server::admin_token_shown`] once it was).
     pub admin_token: Option<String>,
+    admin_token_id: Option<i64>,
     pub state: Arc<AppState>,
     stop: tokio::sync::watch::Sender<bool>,
     task: tokio::task::JoinHandle<std::io::Result<()>>,
@@ -189,33 +246,10 @@ pub enum StartError {
 }
 
 impl Server {
-    /// Opens the database (creating and migrating it), creates the first admin token if there is
-    /// none, queues unfinished jobs again, binds and starts serving.
+    /// Binds first (a bad address or a port in use creates nothing), then opens the database
+    /// (creating and migrating it), creates the first admin token if there is none (or replaces
+    /// one that was never shown), queues unfinished jobs again and starts serving.
     pub async fn start(cfg: ServerConfig) -> Result<Server, StartError> {
-        let store = Store::open(&cfg.db).await?;
-        let admin_token = if store.token_count().await? == 0 {
-            Some(crate::service::create_token(&store, Role::Admin, &[], Some("first admin")).await?)
-        } else {
-            None
-        };
-        let latest: Vec<Position> = store
-            .latest_estimates()
-            .await?
-            .iter()
-            .map(|(r, v)| Position::from_row(r, *v))
-            .collect();
-        let (hub, writer) = LiveHub::start(store.clone(), latest);
-        let (jobs_q, rx) = jobs::Jobs::new();
-        let (stop, stop_rx) = tokio::sync::watch::channel(false);
-        let state = Arc::new(AppState::new(store.clone(), hub, jobs_q, stop_rx.clone()));
-        for j in store.unfinished_jobs().await? {
-            store
-                .update_job(j.id, "queued", 0.0, None, None, None)
-                .await?;
-            state.jobs.enqueue(j.id);
-            tracing::info!(job = j.id, "queued again after a restart");
-        }
-        let worker = tokio::spawn(jobs::run(state.clone(), rx, stop_rx.clone()));
         let listener = tokio::net::TcpListener::bind(&cfg.bind)
             .await
             .map_err(|source| StartError::Bind {
@@ -226,6 +260,46 @@ impl Server {
             addr: cfg.bind.clone(),
             source,
         })?;
+        // Replies are small and latency matters more than packet count (a gateway waits for each
+        // estimate).
+        let listener = listener.tap_io(|tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
+        let store = Store::open(&cfg.db).await?;
+        let (admin_token, admin_token_id) = {
+            let token = crate::service::new_token();
+            match store
+                .first_admin_token(&crate::service::token_hash(&token))
+                .await?
+            {
+                Some(id) => (Some(token), Some(id)),
+                None => (None, None),
+            }
+        };
+        let latest: Vec<Position> = store
+            .latest_estimates()
+            .await?
+            .iter()
+            .map(|(r, v)| Position::from_row(r, *v))
+            .collect();
+        let metrics = Arc::new(Metrics::new());
+        let (hub, writer) = LiveHub::start(store.clone(), latest, metrics.clone());
+        let (jobs_q, rx) = jobs::Jobs::new(metrics.jobs_queued.clone());
+        let (stop, stop_rx) = tokio::sync::watch::channel(false);
+        let mut app_state = AppState::new(store.clone(), hub, jobs_q, stop_rx.clone(), metrics);
+        app_state.metrics_token = cfg
+            .metrics_token
+            .as_deref()
+            .map(crate::service::token_hash);
+        let state = Arc::new(app_state);
+        for j in store.unfinished_jobs().await? {
+            store
+                .update_job(j.id, JobStatus::Queued, 0.0, None, None, None)
+                .await?;
+            state.jobs.enqueue(j.id);
+            tracing::info!(job = j.id, "queued again after a restart");
+        }
+        let worker = tokio::spawn(jobs::run(state.clone(), rx, stop_rx.clone()));
         let app = router(state.clone(), cfg.static_dir.clone());
         let mut rx = stop_rx;
         let task = tokio::spawn(async move {
@@ -239,12 +313,22 @@ impl Server {
         Ok(Server {
             addr,
             admin_token,
+            admin_token_id,
             state,
             stop,
             task,
             worker,
             writer,
         })
+    }
+
+    /// Records that the first admin token was shown (printed): until then, every start replaces
+    /// it with a new one, so an operator is never locked out by a start that failed to print it.
+    pub async fn admin_token_shown(&self) -> Result<(), StoreError> {
+        match self.admin_token_id {
+            Some(id) => self.state.store.token_shown(id).await,
+            None => Ok(()),
+        }
     }
 
     /// Stops gracefully: no new requests, sockets closed with 1001, the running training job
@@ -309,7 +393,12 @@ pub async fn serve(cfg: ServerConfig) -> Result<(), StartError> {
     let stop = StopSignal::install().map_err(StartError::Signals)?;
     let server = Server::start(cfg).await?;
     if let Some(t) = &server.admin_token {
+        use std::io::Write;
         println!("Created the first admin token (shown only this once; keep it):\n{t}");
+        // Only a token that reached stdout counts as shown.
+        if std::io::stdout().flush().is_ok() {
+            server.admin_token_shown().await?;
+        }
     }
     println!("posetrack listening on http://{}", server.addr);
     stop.wait().await;

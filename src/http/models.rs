@@ -2,15 +2,19 @@
 
 use super::auth::Auth;
 use super::error::{ApiError, ApiResult, ErrorBody};
-use super::subjects::parse_body;
+use super::extract::{ApiJsonRaw, ApiPath};
+use super::idem;
 use crate::core::features::FeatureEncoding;
 use crate::core::model::{ClusterCount, ParamError, TrainParams};
 use crate::service::AppState;
+use crate::service::error::ServiceResult;
+use crate::service::idempotency::Answer;
 use crate::service::jobs::TrainJobRequest;
-use crate::storage::{JobRow, ModelRow, Role};
+use crate::storage::{JobRow, JobStatus, ModelRow, Role};
 use axum::Json;
-use axum::extract::{Path, State};
-use axum::http::StatusCode;
+use axum::extract::State;
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::Response;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use utoipa::ToSchema;
@@ -20,20 +24,27 @@ use utoipa::ToSchema;
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TrainRequest {
-    /// Sessions of this subject to train on, in order.
+    /// Sessions of this subject to train on, in order: 1 to 10,000, each once.
+    #[schema(min_items = 1, max_items = 10000)]
     pub session_ids: Vec<i64>,
     /// `euler` (default, the paper's) or `kinematic`.
-    #[schema(value_type = Option<String>)]
+    #[schema(value_type = Option<FeatureEncodingDoc>)]
     pub features: Option<FeatureEncoding>,
-    /// Latent dimension d (default 3 for euler, 6 for kinematic).
+    /// Latent dimension d (default 3 for euler, 6 for kinematic); at least 1 and at most the
+    /// posture dimension (at most 64).
+    #[schema(minimum = 1, maximum = 64)]
     pub latent_dim: Option<usize>,
-    /// A fixed number of clusters; otherwise `cluster_fraction`.
+    /// A fixed number of clusters (1 to 100,000); otherwise `cluster_fraction`. Not both.
+    #[schema(minimum = 1, maximum = 100000)]
     pub clusters: Option<usize>,
-    /// Clusters as a fraction of the training points (default 0.02).
+    /// Clusters as a fraction of the training points (default 0.02), in (0, 1].
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
     pub cluster_fraction: Option<f64>,
-    /// k-means restarts (default 5).
+    /// k-means restarts (default 5), 1 to 50.
+    #[schema(minimum = 1, maximum = 50)]
     pub kmeans_restarts: Option<usize>,
-    /// Lloyd iterations per restart at most (default 100).
+    /// Lloyd iterations per restart at most (default 100), 1 to 10,000.
+    #[schema(minimum = 1, maximum = 10000)]
     pub kmeans_max_iter: Option<usize>,
     /// Seed of every random choice in training (default 0).
     pub seed: Option<u64>,
@@ -45,6 +56,18 @@ pub struct TrainRequest {
     pub ridge: Option<f64>,
     /// Gap limit in seconds (default 1).
     pub max_gap_s: Option<f64>,
+}
+
+/// The posture encodings.
+#[derive(ToSchema)]
+#[schema(as = FeatureEncoding)]
+#[allow(dead_code)]
+#[serde(rename_all = "lowercase")]
+enum FeatureEncodingDoc {
+    /// Euler angles of every device (the paper's).
+    Euler,
+    /// Joint positions from the segment lengths, in the posture's heading frame.
+    Kinematic,
 }
 
 impl TrainRequest {
@@ -85,17 +108,46 @@ impl TrainRequest {
             };
             ApiError::invalid(field, e.to_string())
         })?;
+        // Bounds on the work one request may ask for (a training job holds the one worker).
+        for (field, v, max) in [
+            ("kmeans_restarts", p.kmeans_restarts, MAX_RESTARTS),
+            ("kmeans_max_iter", p.kmeans_max_iter, MAX_ITERATIONS),
+            ("latent_dim", p.latent_dim, MAX_LATENT_DIM),
+        ] {
+            if v > max {
+                return Err(ApiError::invalid(
+                    field,
+                    format!("{field} must be at most {max}"),
+                ));
+            }
+        }
+        if let ClusterCount::Fixed(k) = p.clusters
+            && k > MAX_CLUSTERS
+        {
+            return Err(ApiError::invalid(
+                "clusters",
+                format!("clusters must be at most {MAX_CLUSTERS}"),
+            ));
+        }
         Ok(p)
     }
 }
+
+/// Most k-means restarts per job (the default is 5; each restart is a full clustering).
+const MAX_RESTARTS: usize = 50;
+/// Most Lloyd iterations per restart (the default is 100; convergence takes tens).
+const MAX_ITERATIONS: usize = 10_000;
+/// Largest latent dimension (the richest posture encoding has a few dozen values).
+const MAX_LATENT_DIM: usize = 64;
+/// Most clusters (2 % of five million training points).
+const MAX_CLUSTERS: usize = 100_000;
 
 /// A training job.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Job {
     pub id: i64,
     pub subject_id: i64,
-    /// `queued`, `running`, `done` or `failed`.
-    pub status: String,
+    pub status: JobStatus,
     /// 0 to 1.
     pub progress: f64,
     /// `loading`, `features`, `pca`, `clustering`, `regression`, `summary`, `done`, `failed`.
@@ -132,54 +184,49 @@ impl Job {
 }
 
 #[utoipa::path(post, path = "/api/v1/subjects/{id}/models", tag = "models",
-    params(("id" = i64, Path, description = "Subject id")),
+    params(("id" = i64, Path, description = "Subject id"),
+           ("Idempotency-Key" = Option<String>, Header, description = "Makes a retry safe: the same key with the same body answers the first answer again (24 hours)")),
     request_body = TrainRequest,
     responses((status = 202, body = Job, description = "Queued; poll GET /api/v1/jobs/{id}"),
               (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+              (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+              (status = 422, body = ErrorBody, description = "The Idempotency-Key was used with another request"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn train(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
-    body: axum::body::Bytes,
-) -> ApiResult<(StatusCode, Json<Job>)> {
+    ApiPath(id): ApiPath<i64>,
+    headers: HeaderMap,
+    ApiJsonRaw(req, raw): ApiJsonRaw<TrainRequest>,
+) -> ApiResult<Response> {
     auth.require(&[Role::Analyst])?;
     state.store.subject(id).await?;
-    let req: TrainRequest = parse_body(&body)?;
     let params = req.params()?;
-    if req.session_ids.is_empty() {
-        return Err(ApiError::invalid(
-            "session_ids",
-            "at least one session is needed",
-        ));
-    }
-    for (i, sid) in req.session_ids.iter().enumerate() {
-        if req.session_ids[..i].contains(sid) {
-            return Err(ApiError::invalid(
-                format!("session_ids[{i}]"),
-                format!("session {sid} is listed twice"),
-            ));
-        }
-        state
-            .store
-            .session(id, *sid)
-            .await
-            .map_err(|e| ApiError::from(e).with("field", format!("session_ids[{i}]")))?;
-    }
     let job_req = TrainJobRequest {
         session_ids: req.session_ids.clone(),
         params,
     };
-    let row = state
-        .store
-        .create_job(
-            id,
-            &serde_json::to_value(&job_req).map_err(|e| ApiError::internal(e.to_string()))?,
-        )
-        .await?;
-    state.jobs.enqueue(row.id);
-    Ok((StatusCode::ACCEPTED, Json(Job::from_row(&state, row))))
+    let route = format!("POST /api/v1/subjects/{id}/models");
+    let idem = idem::request(&headers, &auth, &route, &[&raw])?;
+    let st = &state;
+    idem::run(
+        &state,
+        idem,
+        |claim| async move {
+            let row = crate::service::jobs::submit(st, id, job_req, claim.as_ref()).await?;
+            job_answer(st, row)
+        },
+        |res, _| async move {
+            let row = st.store.job(idem::resource_id(&res, "job_id")?).await?;
+            job_answer(st, row)
+        },
+    )
+    .await
+}
+
+fn job_answer(state: &AppState, row: JobRow) -> ServiceResult<Answer> {
+    idem::answer(StatusCode::ACCEPTED, &Job::from_row(state, row))
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}", tag = "models",
@@ -190,7 +237,7 @@ pub async fn train(
 pub async fn get_job(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
+    ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Job>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
     let row = state.store.job(id).await?;
@@ -240,7 +287,7 @@ fn model_of(r: ModelRow, active: Option<i64>) -> Model {
 pub async fn list_models(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
+    ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Vec<Model>>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
     let active = state.store.active_version(id).await?;
@@ -263,7 +310,7 @@ pub async fn list_models(
 pub async fn get_model(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path((id, version)): Path<(i64, i64)>,
+    ApiPath((id, version)): ApiPath<(i64, i64)>,
 ) -> ApiResult<Json<Model>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
     let active = state.store.active_version(id).await?;
@@ -281,7 +328,7 @@ pub async fn get_model(
 pub async fn download_model(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path((id, version)): Path<(i64, i64)>,
+    ApiPath((id, version)): ApiPath<(i64, i64)>,
 ) -> ApiResult<axum::response::Response> {
     use axum::response::IntoResponse;
     auth.require(&[Role::Analyst, Role::Operator])?;
@@ -296,15 +343,17 @@ pub async fn download_model(
 #[utoipa::path(post, path = "/api/v1/subjects/{id}/models/{version}/activate", tag = "models",
     params(("id" = i64, Path, description = "Subject id"), ("version" = i64, Path, description = "Model version")),
     responses((status = 200, body = Model, description = "Now active; new streams use it"),
-              (status = 404, body = ErrorBody), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
+              (status = 404, body = ErrorBody),
+              (status = 409, body = ErrorBody, description = "The stored model fails its checks (e.g. a non-finite number) and cannot be tracked with"),
+              (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn activate(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path((id, version)): Path<(i64, i64)>,
+    ApiPath((id, version)): ApiPath<(i64, i64)>,
 ) -> ApiResult<Json<Model>> {
     auth.require(&[Role::Analyst])?;
-    state.store.activate(id, version).await?;
+    crate::service::activate(&state, id, version).await?;
     Ok(Json(model_of(
         state.store.model(id, version).await?,
         Some(version),

@@ -2,12 +2,13 @@
 
 use super::auth::Auth;
 use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::{ApiPath, ApiQuery};
 use crate::core::metrics::downsample_indices;
 use crate::service::AppState;
 use crate::service::live::Position;
 use crate::storage::Role;
 use axum::Json;
-use axum::extract::{Path, Query, State};
+use axum::extract::State;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use utoipa::ToSchema;
@@ -22,7 +23,7 @@ const READERS: &[Role] = &[Role::Operator, Role::Analyst];
 pub async fn position(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
+    ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Position>> {
     auth.require(READERS)?;
     state.store.subject(id).await?;
@@ -42,17 +43,23 @@ pub async fn positions(
     auth: Auth,
 ) -> ApiResult<Json<Vec<Position>>> {
     auth.require(READERS)?;
-    Ok(Json(state.hub.latest_all(None)))
+    Ok(Json(state.hub.latest_all()))
 }
+
+/// Most points one track request returns; memory and time per request are bounded by it, not by
+/// the history's length (about 100 bytes of JSON a point, so 10 MB at most).
+pub const MAX_TRACK_POINTS: usize = 100_000;
 
 /// History filters.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
 pub struct TrackQuery {
-    /// Earliest sample time, seconds (inclusive).
+    /// Earliest sample time, seconds (inclusive); a finite number.
     pub from: Option<f64>,
-    /// Latest sample time, seconds (inclusive).
+    /// Latest sample time, seconds (inclusive); a finite number.
     pub to: Option<f64>,
-    /// At most this many points, evenly thinned with both ends kept (default 1000, up to 100,000).
+    /// At most this many points, evenly thinned with both ends kept (default 1000), 1 to 100,000.
+    #[param(minimum = 1, maximum = 100000)]
     pub max_points: Option<usize>,
     /// Only this stream.
     pub stream_id: Option<String>,
@@ -89,16 +96,16 @@ pub struct Track {
 pub async fn track(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
-    Query(q): Query<TrackQuery>,
+    ApiPath(id): ApiPath<i64>,
+    ApiQuery(q): ApiQuery<TrackQuery>,
 ) -> ApiResult<Json<Track>> {
     auth.require(READERS)?;
     state.store.subject(id).await?;
     let max_points = q.max_points.unwrap_or(1000);
-    if !(1..=100_000).contains(&max_points) {
+    if !(1..=MAX_TRACK_POINTS).contains(&max_points) {
         return Err(ApiError::invalid(
             "max_points",
-            "max_points must be 1 to 100000",
+            format!("max_points must be 1 to {MAX_TRACK_POINTS}"),
         ));
     }
     for (name, v) in [("from", q.from), ("to", q.to)] {
@@ -111,15 +118,15 @@ pub async fn track(
     }
     // Everything published so far is in the database before reading.
     state.hub.flush().await;
-    let rows = state
+    let (total, rows) = state
         .store
-        .track(id, q.stream_id.as_deref(), q.from, q.to)
+        .track(id, q.stream_id.as_deref(), q.from, q.to, |n| {
+            downsample_indices(n, max_points)
+        })
         .await?;
-    let idx = downsample_indices(rows.len(), max_points);
-    let points = idx
+    let points = rows
         .iter()
-        .map(|&i| {
-            let r = &rows[i];
+        .map(|r| {
             TrackPoint {
                 stream_id: r.stream_id.clone(),
                 seq: r.seq,
@@ -135,7 +142,7 @@ pub async fn track(
         .collect();
     Ok(Json(Track {
         subject_id: id,
-        total: rows.len(),
+        total,
         points,
     }))
 }

@@ -1,19 +1,23 @@
 //! Capture sessions of a subject: upload (JSON, CSV, or BVH / ASF+AMC through virtual sensors),
 //! list, get, download the frames again, delete.
 
+use super::MAX_BODY_BYTES;
 use super::auth::Auth;
 use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::{ApiPath, ApiQuery};
+use super::idem;
 use crate::core::sensors::{NoisePreset, OrientationForm};
-use crate::core::session::CaptureSession;
 use crate::formats::csv::session_to_csv;
 use crate::formats::json::session_from_json;
-use crate::service::AppState;
-use crate::service::ingest::{self, MocapOptions};
+use crate::service::error::{ServiceError, ServiceResult};
+use crate::service::idempotency::Answer;
+use crate::service::ingest::{self, Upload};
+use crate::service::{AppState, limits};
 use crate::storage::{NewSession, Role};
 use axum::Json;
 use axum::body::Body;
-use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
-use axum::http::{StatusCode, header};
+use axum::extract::{FromRequest, Multipart, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -56,11 +60,6 @@ pub struct UploadForm {
     name: Option<String>,
 }
 
-fn text_of(field: &str, bytes: &[u8]) -> ApiResult<String> {
-    String::from_utf8(bytes.to_vec())
-        .map_err(|_| ApiError::invalid(field, format!("{field}: not UTF-8 text")))
-}
-
 fn parse_opt<T: std::str::FromStr>(field: &str, v: &str) -> ApiResult<T>
 where
     T::Err: std::fmt::Display,
@@ -70,54 +69,67 @@ where
         .map_err(|e| ApiError::invalid(field, format!("{field}: {e}")))
 }
 
-fn by_extension(
-    file: &str,
-    text: &str,
-    opts: &MocapOptions,
-) -> ApiResult<(CaptureSession, &'static str)> {
-    let ext = std::path::Path::new(file)
-        .extension()
-        .map(|e| e.to_string_lossy().to_ascii_lowercase())
-        .unwrap_or_default();
-    match ext.as_str() {
-        "bvh" => Ok((ingest::from_bvh(file, text, opts)?, "bvh")),
-        "json" => Ok((ingest::from_json(file, text)?, "json")),
-        "csv" => Ok((ingest::from_csv(file, text)?, "csv")),
-        _ => Err(ApiError::invalid(
-            "file",
-            format!("{file}: unknown file type; expected .bvh, .json or .csv (ASF/AMC go in the asf and amc parts)"),
-        )
-        .with("file", file)),
+/// Largest text field of a multipart upload (devices, names, numbers), bytes.
+const MAX_FORM_FIELD_BYTES: usize = 4 << 10;
+
+fn field_text(name: &str, bytes: &[u8]) -> ApiResult<String> {
+    if bytes.len() > MAX_FORM_FIELD_BYTES {
+        return Err(ApiError::too_large(format!(
+            "multipart field {name} is {} bytes; at most {MAX_FORM_FIELD_BYTES}",
+            bytes.len()
+        ))
+        .with("field", name));
+    }
+    String::from_utf8(bytes.to_vec())
+        .map_err(|_| ApiError::invalid(name, format!("{name}: not UTF-8 text")))
+}
+
+/// A multipart error: 413 when the body limit was hit, else 400.
+fn multipart_error(name: &str, e: axum::extract::multipart::MultipartError) -> ApiError {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError::too_large(format!("the upload is larger than {MAX_BODY_BYTES} bytes"))
+            .with("field", "body")
+            .with("limit", MAX_BODY_BYTES)
+    } else {
+        ApiError::invalid(name, format!("multipart: {}", e.body_text()))
     }
 }
 
-async fn from_multipart(mut mp: Multipart) -> ApiResult<Vec<NewSession>> {
-    let mut files: Vec<(String, String)> = Vec::new();
-    let mut asf: Option<(String, String)> = None;
-    let mut amcs: Vec<(String, String)> = Vec::new();
-    let mut opts = MocapOptions::default();
+/// Reads the multipart form: file parts as bytes, options parsed. Returns the upload and the
+/// parts that define it for an idempotency fingerprint (name, file name and bytes of each).
+async fn read_multipart(mut mp: Multipart) -> ApiResult<(Upload, Vec<Vec<u8>>)> {
+    let mut up = Upload::default();
+    let mut parts: Vec<Vec<u8>> = Vec::new();
     while let Some(field) = mp
         .next_field()
         .await
-        .map_err(|e| ApiError::invalid("body", format!("multipart: {e}")))?
+        .map_err(|e| multipart_error("body", e))?
     {
         let name = field.name().unwrap_or("").to_string();
         let file_name = field.file_name().map(str::to_string);
-        let bytes = field
-            .bytes()
-            .await
-            .map_err(|e| ApiError::invalid(&name, format!("multipart part {name}: {e}")))?;
-        let text = text_of(&name, &bytes)?;
+        let bytes = field.bytes().await.map_err(|e| multipart_error(&name, e))?;
+        parts.push(name.clone().into_bytes());
+        parts.push(file_name.clone().unwrap_or_default().into_bytes());
         let fname = || file_name.clone().unwrap_or_else(|| name.clone());
         match name.as_str() {
-            "file" => files.push((fname(), text)),
-            "asf" => {
-                if asf.is_some() {
-                    return Err(ApiError::invalid("asf", "only one asf part per upload"));
+            "file" | "asf" | "amc" => {
+                // The fingerprint takes a digest of big parts, not a copy.
+                parts.push(crate::storage::sha256_hex(&bytes).into_bytes());
+                match name.as_str() {
+                    "file" => up.files.push((fname(), bytes)),
+                    "asf" if up.asf.is_some() => {
+                        return Err(ApiError::invalid("asf", "only one asf part per upload"));
+                    }
+                    "asf" => up.asf = Some((fname(), bytes)),
+                    _ => up.amcs.push((fname(), bytes)),
                 }
-                asf = Some((fname(), text));
+                continue;
             }
-            "amc" => amcs.push((fname(), text)),
+            _ => parts.push(bytes.to_vec()),
+        }
+        let text = field_text(&name, &bytes)?;
+        let opts = &mut up.opts;
+        match name.as_str() {
             "devices" => {
                 opts.devices = Some(
                     text.split(',')
@@ -151,7 +163,11 @@ async fn from_multipart(mut mp: Multipart) -> ApiResult<Vec<NewSession>> {
                 }
                 opts.scale = Some(s)
             }
-            "name" => opts.name = Some(text.trim().to_string()),
+            "name" => {
+                let n = text.trim().to_string();
+                limits::check_name("name", &n)?;
+                opts.name = Some(n)
+            }
             other => {
                 return Err(ApiError::invalid(
                     other,
@@ -160,53 +176,40 @@ async fn from_multipart(mut mp: Multipart) -> ApiResult<Vec<NewSession>> {
             }
         }
     }
-    if asf.is_some() == amcs.is_empty() {
-        return Err(ApiError::invalid(
-            if asf.is_some() { "amc" } else { "asf" },
-            "an ASF skeleton needs at least one amc part, and amc parts need the asf part",
-        ));
-    }
-    if files.is_empty() && amcs.is_empty() {
-        return Err(ApiError::invalid("file", "no file in the upload"));
-    }
-    if opts.name.is_some() && files.len() + amcs.len() > 1 {
-        return Err(ApiError::invalid(
-            "name",
-            "name can only be given for a single file",
-        ));
-    }
-    let mut out = Vec::new();
-    for (f, text) in &files {
-        let (s, source) = by_extension(f, text, &opts)?;
-        out.push(ingest::prepare(f, source, &s)?);
-    }
-    if let Some((af, atext)) = &asf {
-        for (mf, mtext) in &amcs {
-            let s = ingest::from_asf_amc(af, atext, mf, mtext, &opts)?;
-            out.push(ingest::prepare(mf, "asf_amc", &s)?);
-        }
-    }
-    Ok(out)
+    up.check()?;
+    Ok((up, parts))
+}
+
+/// The parsing of an upload, to run off the async runtime.
+type ParseFn = Box<dyn FnOnce() -> ServiceResult<Vec<NewSession>> + Send>;
+
+fn sessions_answer(rows: Vec<SessionSummary>) -> ServiceResult<Answer> {
+    idem::answer(StatusCode::CREATED, &SessionsCreated { sessions: rows })
 }
 
 #[utoipa::path(post, path = "/api/v1/subjects/{id}/sessions", tag = "sessions",
-    params(("id" = i64, Path, description = "Subject id")),
-    request_body(description = "The session JSON (`application/json`), the documented CSV (`text/csv`), or a multipart form with mocap files and virtual-sensor options",
+    params(("id" = i64, Path, description = "Subject id"),
+           ("Idempotency-Key" = Option<String>, Header, description = "Makes a retry safe: the same key with the same files and options answers the first answer again (24 hours)")),
+    request_body(description = "The session JSON (`application/json`), the documented CSV (`text/csv`), or a multipart form with mocap files and virtual-sensor options. At most 512 MiB.",
         content(
             (Object = "application/json"),
             (String = "text/csv"),
             (UploadForm = "multipart/form-data"))),
     responses((status = 201, body = SessionsCreated),
-              (status = 400, body = ErrorBody, description = "Invalid; details name the field, frame_index, file and line"),
-              (status = 404, body = ErrorBody), (status = 415, body = ErrorBody),
+              (status = 400, body = ErrorBody, description = "Invalid (an empty body too); details name the field, frame_index, file and line"),
+              (status = 404, body = ErrorBody), (status = 413, body = ErrorBody, description = "Over 512 MiB"),
+              (status = 415, body = ErrorBody),
+              (status = 422, body = ErrorBody, description = "The Idempotency-Key was used with another request"),
+              (status = 503, body = ErrorBody, description = "Other uploads kept the service busy for 120 s"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn upload_session(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
+    ApiPath(id): ApiPath<i64>,
+    headers: HeaderMap,
     req: Request,
-) -> ApiResult<(StatusCode, Json<SessionsCreated>)> {
+) -> ApiResult<Response> {
     auth.require(&[Role::Analyst])?;
     state.store.subject(id).await?;
     let ctype = req
@@ -216,44 +219,60 @@ pub async fn upload_session(
         .unwrap_or("")
         .to_ascii_lowercase();
     let essence = ctype.split(';').next().unwrap_or("").trim().to_string();
-    let sessions = match essence.as_str() {
-        "multipart/form-data" => {
-            let mp = Multipart::from_request(req, &state)
-                .await
-                .map_err(|e| ApiError::invalid("body", format!("multipart: {e}")))?;
-            from_multipart(mp).await?
+    if !["multipart/form-data", "application/json", "text/csv"].contains(&essence.as_str()) {
+        return Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            format!("Content-Type {ctype:?}: expected application/json, text/csv or multipart/form-data"),
+        )
+        .with("field", "Content-Type"));
+    }
+    // The body is read only once it is this upload's turn, so waiting uploads hold no memory.
+    let _permit = ingest::permit(&state).await?;
+    let route = format!("POST /api/v1/subjects/{id}/sessions");
+    let (parse, idem): (ParseFn, _) = if essence == "multipart/form-data" {
+        let mp = Multipart::from_request(req, &state)
+            .await
+            .map_err(|e| ApiError::invalid("body", format!("multipart: {}", e.body_text())))?;
+        let (up, parts) = read_multipart(mp).await?;
+        let refs: Vec<&[u8]> = parts.iter().map(Vec::as_slice).collect();
+        (
+            Box::new(move || up.sessions()),
+            idem::request(&headers, &auth, &route, &refs)?,
+        )
+    } else {
+        let bytes = super::extract::body_bytes(req, MAX_BODY_BYTES).await?;
+        if bytes.is_empty() {
+            return Err(ApiError::invalid("body", "the body is empty"));
         }
-        "application/json" | "text/csv" => {
-            let bytes = axum::body::to_bytes(req.into_body(), super::MAX_BODY_BYTES)
-                .await
-                .map_err(|e| ApiError::invalid("body", format!("body: {e}")))?;
-            let text = text_of("body", &bytes)?;
-            let s = if essence == "text/csv" {
-                ingest::from_csv("body", &text)?
-            } else {
-                ingest::from_json("body", &text)?
-            };
-            vec![ingest::prepare(
-                "body",
-                if essence == "text/csv" { "csv" } else { "json" },
-                &s,
-            )?]
-        }
-        _ => {
-            return Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_media_type",
-                format!("Content-Type {ctype:?}: expected application/json, text/csv or multipart/form-data"),
-            )
-            .with("field", "Content-Type"));
-        }
+        let digest = crate::storage::sha256_hex(&bytes);
+        let source = if essence == "text/csv" { "csv" } else { "json" };
+        (
+            Box::new(move || Ok(vec![ingest::body_session(source, bytes)?])),
+            idem::request(
+                &headers,
+                &auth,
+                &route,
+                &[essence.as_bytes(), digest.as_bytes()],
+            )?,
+        )
     };
-    let rows = state.store.insert_sessions(id, &sessions).await?;
-    tracing::info!(subject = id, n = rows.len(), "sessions stored");
-    Ok((
-        StatusCode::CREATED,
-        Json(SessionsCreated { sessions: rows }),
-    ))
+    let st = &state;
+    idem::run(
+        &state,
+        idem,
+        |claim| async move {
+            let rows = ingest::store_upload(st, id, parse, claim.as_ref()).await?;
+            tracing::info!(subject = id, n = rows.len(), "sessions stored");
+            sessions_answer(rows)
+        },
+        |res, _| async move {
+            let ids: Vec<i64> = serde_json::from_value(res["session_ids"].clone())
+                .map_err(|e| ServiceError::internal(format!("idempotency record: {e}")))?;
+            sessions_answer(st.store.sessions_by_id(id, &ids).await?)
+        },
+    )
+    .await
 }
 
 #[utoipa::path(get, path = "/api/v1/subjects/{id}/sessions", tag = "sessions",
@@ -264,7 +283,7 @@ pub async fn upload_session(
 pub async fn list_sessions(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
+    ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Vec<SessionSummary>>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
     Ok(Json(state.store.sessions(id).await?))
@@ -278,71 +297,99 @@ pub async fn list_sessions(
 pub async fn get_session(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path((id, sid)): Path<(i64, i64)>,
+    ApiPath((id, sid)): ApiPath<(i64, i64)>,
 ) -> ApiResult<Json<SessionSummary>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
     Ok(Json(state.store.session(id, sid).await?))
 }
 
+/// The download format.
+#[derive(Clone, Copy, Debug, Default, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum FramesFormat {
+    /// The session JSON, byte for byte what the engine exports.
+    #[default]
+    Json,
+    /// The documented CSV.
+    Csv,
+}
+
 /// `format=json` (default) or `csv`.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
 pub struct FramesQuery {
-    pub format: Option<String>,
+    pub format: Option<FramesFormat>,
+}
+
+/// `Content-Disposition: attachment` for a stored name: an ASCII fallback with anything but
+/// letters, digits, `-`, `_`, `.` and space replaced by `_`, and the exact name as RFC 5987
+/// `filename*` (UTF-8, percent-encoded), so no name can break or extend the header.
+pub fn attachment(name: &str, ext: &str) -> HeaderValue {
+    let fallback: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.' | ' ') {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let full = format!("{name}.{ext}");
+    let exact = percent_encoding::utf8_percent_encode(&full, percent_encoding::NON_ALPHANUMERIC);
+    HeaderValue::from_str(&format!(
+        "attachment; filename=\"{fallback}.{ext}\"; filename*=UTF-8''{exact}"
+    ))
+    .unwrap_or_else(|_| HeaderValue::from_static("attachment"))
 }
 
 #[utoipa::path(get, path = "/api/v1/subjects/{id}/sessions/{session_id}/frames", tag = "sessions",
     params(("id" = i64, Path, description = "Subject id"), ("session_id" = i64, Path, description = "Session id"), FramesQuery),
     responses((status = 200, description = "The whole session, byte for byte what the engine exports (`posetrack import --to x.json|x.csv`)",
                 content((Object = "application/json"), (String = "text/csv"))),
-              (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+              (status = 400, body = ErrorBody, description = "A bad format, or a session CSV cannot hold"), (status = 404, body = ErrorBody),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn download_frames(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path((id, sid)): Path<(i64, i64)>,
-    Query(q): Query<FramesQuery>,
+    ApiPath((id, sid)): ApiPath<(i64, i64)>,
+    ApiQuery(q): ApiQuery<FramesQuery>,
 ) -> ApiResult<Response> {
     auth.require(&[Role::Analyst])?;
     let body = state.store.session_body(id, sid).await?;
     let name = state.store.session(id, sid).await?.name;
-    match q.format.as_deref().unwrap_or("json") {
-        "json" => Ok((
+    match q.format.unwrap_or_default() {
+        FramesFormat::Json => Ok((
             [
-                (header::CONTENT_TYPE, "application/json".to_string()),
-                (
-                    header::CONTENT_DISPOSITION,
-                    format!("attachment; filename=\"{name}.json\""),
-                ),
+                (header::CONTENT_TYPE, HeaderValue::from_static("application/json")),
+                (header::CONTENT_DISPOSITION, attachment(&name, "json")),
             ],
             Body::from(body),
         )
             .into_response()),
-        "csv" => {
-            let s = session_from_json(&body)
-                .map_err(|e| ApiError::internal(format!("stored session: {e}")))?;
-            let csv = session_to_csv(&s).map_err(|e| {
-                ApiError::invalid(
-                    "format",
-                    format!("this session cannot be written as CSV: {e}"),
-                )
-            })?;
+        FramesFormat::Csv => {
+            let csv = tokio::task::spawn_blocking(move || {
+                let s = session_from_json(&body)
+                    .map_err(|e| ApiError::from(ServiceError::internal(format!("stored session: {e}"))))?;
+                session_to_csv(&s).map_err(|e| {
+                    ApiError::invalid(
+                        "format",
+                        format!("this session cannot be written as CSV: {e}"),
+                    )
+                })
+            })
+            .await
+            .map_err(|e| ApiError::from(ServiceError::internal(format!("csv task: {e}"))))??;
             Ok((
                 [
-                    (header::CONTENT_TYPE, "text/csv".to_string()),
-                    (
-                        header::CONTENT_DISPOSITION,
-                        format!("attachment; filename=\"{name}.csv\""),
-                    ),
+                    (header::CONTENT_TYPE, HeaderValue::from_static("text/csv")),
+                    (header::CONTENT_DISPOSITION, attachment(&name, "csv")),
                 ],
                 Body::from(csv),
             )
                 .into_response())
         }
-        other => Err(ApiError::invalid(
-            "format",
-            format!("format must be json or csv, got {other:?}"),
-        )),
     }
 }
 
@@ -355,7 +402,7 @@ pub async fn download_frames(
 pub async fn delete_session(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path((id, sid)): Path<(i64, i64)>,
+    ApiPath((id, sid)): ApiPath<(i64, i64)>,
 ) -> ApiResult<StatusCode> {
     auth.require(&[Role::Analyst])?;
     state.store.delete_session(id, sid).await?;

@@ -2,12 +2,17 @@
 
 use super::auth::Auth;
 use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::{ApiJson, ApiJsonRaw, ApiPath, ApiQuery};
+use super::idem;
 use crate::core::session::SegmentLengths;
-use crate::service::AppState;
+use crate::service::error::{ServiceError, ServiceResult};
+use crate::service::idempotency::{self, Answer};
+use crate::service::{AppState, limits};
 use crate::storage::{Role, SubjectRow};
 use axum::Json;
-use axum::extract::{Path, Query, State};
-use axum::http::StatusCode;
+use axum::extract::State;
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::Response;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use utoipa::ToSchema;
@@ -49,6 +54,8 @@ impl From<SubjectRow> for Subject {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewSubject {
+    /// 1 to 200 characters, not blank, no control characters.
+    #[schema(min_length = 1, max_length = 200)]
     pub name: String,
     #[serde(default)]
     #[schema(value_type = Option<Object>)]
@@ -62,6 +69,8 @@ pub struct NewSubject {
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SubjectUpdate {
+    /// 1 to 200 characters, not blank, no control characters.
+    #[schema(min_length = 1, max_length = 200)]
     pub name: Option<String>,
     #[schema(value_type = Option<Object>)]
     pub metadata: Option<serde_json::Value>,
@@ -76,26 +85,6 @@ fn some_or_null<'de, D: serde::Deserializer<'de>>(
     Ok(Some(Option::deserialize(d)?))
 }
 
-fn check_name(name: &str) -> ApiResult<()> {
-    if name.trim().is_empty() || name.len() > 200 {
-        return Err(ApiError::invalid(
-            "name",
-            "name must be 1 to 200 characters, not blank",
-        ));
-    }
-    Ok(())
-}
-
-fn check_metadata(m: &serde_json::Value) -> ApiResult<()> {
-    if !m.is_object() {
-        return Err(ApiError::invalid(
-            "metadata",
-            "metadata must be a JSON object",
-        ));
-    }
-    Ok(())
-}
-
 fn check_lengths(v: &serde_json::Value) -> ApiResult<()> {
     let l: SegmentLengths = serde_json::from_value(v.clone()).map_err(|e| {
         ApiError::invalid(
@@ -107,40 +96,54 @@ fn check_lengths(v: &serde_json::Value) -> ApiResult<()> {
         .map_err(|e| ApiError::invalid(format!("segment_lengths.{}", e.field()), e.to_string()))
 }
 
-/// Parses a JSON body, turning serde's message into an `invalid` error.
-pub fn parse_body<T: serde::de::DeserializeOwned>(body: &[u8]) -> ApiResult<T> {
-    serde_json::from_slice(body).map_err(|e| {
-        let msg = e.to_string();
-        let field = super::error::serde_error_field(&msg)
-            .unwrap_or("body")
-            .to_string();
-        ApiError::invalid(field, format!("request body: {msg}"))
-    })
+fn subject_answer(row: SubjectRow, status: StatusCode) -> ServiceResult<Answer> {
+    idem::answer(status, &Subject::from(row))
 }
 
 #[utoipa::path(post, path = "/api/v1/subjects", tag = "subjects",
     request_body = NewSubject,
+    params(("Idempotency-Key" = Option<String>, Header, description = "Makes a retry safe: the same key with the same body answers the first answer again (1 to 255 visible ASCII characters; kept 24 hours)")),
     responses((status = 201, body = Subject), (status = 400, body = ErrorBody),
+              (status = 413, body = ErrorBody, description = "Body over 1 MiB, or metadata over 16 KiB"),
+              (status = 415, body = ErrorBody),
+              (status = 422, body = ErrorBody, description = "The Idempotency-Key was used with another request"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn create_subject(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    body: axum::body::Bytes,
-) -> ApiResult<(StatusCode, Json<Subject>)> {
+    headers: HeaderMap,
+    ApiJsonRaw(req, raw): ApiJsonRaw<NewSubject>,
+) -> ApiResult<Response> {
     auth.require(&[Role::Analyst])?;
-    let req: NewSubject = parse_body(&body)?;
-    check_name(&req.name)?;
+    limits::check_name("name", &req.name)?;
     let metadata = req.metadata.unwrap_or_else(|| serde_json::json!({}));
-    check_metadata(&metadata)?;
+    limits::check_metadata(&metadata)?;
     if let Some(l) = &req.segment_lengths {
         check_lengths(l)?;
     }
-    let row = state
-        .store
-        .create_subject(req.name.trim(), &metadata, req.segment_lengths.as_ref())
-        .await?;
-    Ok((StatusCode::CREATED, Json(Subject::from(row))))
+    let idem = idem::request(&headers, &auth, "POST /api/v1/subjects", &[&raw])?;
+    let store = &state.store;
+    idem::run(
+        &state,
+        idem,
+        |claim| async move {
+            let row = store
+                .create_subject(
+                    req.name.trim(),
+                    &metadata,
+                    req.segment_lengths.as_ref(),
+                    claim.as_ref().map(|c| &c.claim),
+                )
+                .await?;
+            subject_answer(row, StatusCode::CREATED)
+        },
+        |res, _| async move {
+            let row = store.subject(idem::resource_id(&res, "subject_id")?).await?;
+            subject_answer(row, StatusCode::CREATED)
+        },
+    )
+    .await
 }
 
 #[utoipa::path(get, path = "/api/v1/subjects", tag = "subjects",
@@ -164,7 +167,7 @@ pub async fn list_subjects(
 pub async fn get_subject(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
+    ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Subject>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
     let r = state.store.subject(id).await?;
@@ -175,22 +178,22 @@ pub async fn get_subject(
     params(("id" = i64, Path, description = "Subject id")),
     request_body = SubjectUpdate,
     responses((status = 200, body = Subject), (status = 400, body = ErrorBody),
-              (status = 404, body = ErrorBody), (status = 401, body = ErrorBody),
+              (status = 404, body = ErrorBody), (status = 413, body = ErrorBody),
+              (status = 415, body = ErrorBody), (status = 401, body = ErrorBody),
               (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn update_subject(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
-    body: axum::body::Bytes,
+    ApiPath(id): ApiPath<i64>,
+    ApiJson(req): ApiJson<SubjectUpdate>,
 ) -> ApiResult<Json<Subject>> {
     auth.require(&[Role::Analyst])?;
-    let req: SubjectUpdate = parse_body(&body)?;
     if let Some(n) = &req.name {
-        check_name(n)?;
+        limits::check_name("name", n)?;
     }
     if let Some(m) = &req.metadata {
-        check_metadata(m)?;
+        limits::check_metadata(m)?;
     }
     if let Some(Some(l)) = &req.segment_lengths {
         check_lengths(l)?;
@@ -209,7 +212,9 @@ pub async fn update_subject(
 
 /// `?force=true` deletes a subject that has models.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
 pub struct DeleteQuery {
+    /// `true` or `false` (default).
     #[serde(default)]
     pub force: bool,
 }
@@ -223,8 +228,8 @@ pub struct DeleteQuery {
 pub async fn delete_subject(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Path(id): Path<i64>,
-    Query(q): Query<DeleteQuery>,
+    ApiPath(id): ApiPath<i64>,
+    ApiQuery(q): ApiQuery<DeleteQuery>,
 ) -> ApiResult<StatusCode> {
     auth.require(&[Role::Analyst])?;
     state.store.delete_subject(id, q.force).await?;
@@ -255,32 +260,58 @@ pub struct CreatedToken {
 
 #[utoipa::path(post, path = "/api/v1/tokens", tag = "access",
     request_body = NewToken,
-    responses((status = 201, body = CreatedToken), (status = 400, body = ErrorBody),
+    params(("Idempotency-Key" = Option<String>, Header, description = "Makes a retry safe: the same key with the same body answers the first answer again, secret included (kept sealed with a key derived from the caller's token; 24 hours)")),
+    responses((status = 201, body = CreatedToken), (status = 400, body = ErrorBody, description = "Invalid; `subjects` only for gateway tokens"),
+              (status = 404, body = ErrorBody, description = "A subject in `subjects` does not exist"),
+              (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+              (status = 422, body = ErrorBody, description = "The Idempotency-Key was used with another request"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn create_token(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    body: axum::body::Bytes,
-) -> ApiResult<(StatusCode, Json<CreatedToken>)> {
+    headers: HeaderMap,
+    ApiJsonRaw(req, raw): ApiJsonRaw<NewToken>,
+) -> ApiResult<Response> {
     auth.require(&[])?;
-    let req: NewToken = parse_body(&body)?;
-    if req.role != Role::Gateway && !req.subjects.is_empty() {
-        return Err(ApiError::invalid(
-            "subjects",
-            "only gateway tokens are bound to subjects",
-        ));
-    }
-    let token =
-        crate::service::create_token(&state.store, req.role, &req.subjects, req.label.as_deref())
-            .await
-            .map_err(|e| ApiError::from(e).with("field", "subjects"))?;
-    Ok((
-        StatusCode::CREATED,
-        Json(CreatedToken {
-            token,
-            role: req.role,
-            subjects: req.subjects,
-        }),
-    ))
+    let idem = idem::request(&headers, &auth, "POST /api/v1/tokens", &[&raw])?;
+    let store = &state.store;
+    let (role, subjects) = (req.role, req.subjects.clone());
+    idem::run(
+        &state,
+        idem,
+        |claim| async move {
+            let token = crate::service::create_token(
+                store,
+                req.role,
+                &req.subjects,
+                req.label.as_deref(),
+                claim.as_ref().map(|c| (&c.claim, &c.seal)),
+            )
+            .await?;
+            idem::answer(
+                StatusCode::CREATED,
+                &CreatedToken {
+                    token,
+                    role: req.role,
+                    subjects: req.subjects,
+                },
+            )
+        },
+        |res, r| async move {
+            let token = res["sealed_token"]
+                .as_str()
+                .and_then(|s| idempotency::unseal(&r.seal, s))
+                .ok_or_else(|| ServiceError::internal("idempotency record: no sealed token"))?;
+            idem::answer(
+                StatusCode::CREATED,
+                &CreatedToken {
+                    token,
+                    role,
+                    subjects,
+                },
+            )
+        },
+    )
+    .await
 }

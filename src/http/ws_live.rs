@@ -1,29 +1,64 @@
 //! The operator WebSocket, `/api/v1/ws/live`: a snapshot of the latest positions, then every new
 //! estimate as it happens. An operator too slow to keep up skips ahead to the newest estimate of
 //! each subject and is told how many it missed; gateways never wait for operators.
+//!
+//! The subscription is a hash set, so the cost per estimate does not depend on how many ids an
+//! operator named; messages and subscriptions are capped
+//! ([`MAX_OPERATOR_MESSAGE_BYTES`], [`MAX_SUBSCRIPTION`]).
 
 use super::auth::Auth;
 use super::error::{ApiError, ApiResult, ErrorBody};
+use super::extract::ApiQuery;
+use super::ws_gateway::{close_with, send, stopped, too_big, upgrade_error};
 use crate::service::AppState;
 use crate::service::live::Position;
+use crate::service::messages::{
+    ErrorMsg, MAX_OPERATOR_MESSAGE_BYTES, MAX_SUBSCRIPTION, OperatorIn, OperatorOut, close,
+    path_and_message, to_text,
+};
 use crate::storage::Role;
+use axum::extract::State;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
-use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
-use axum::extract::{Query, State};
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
 use serde::Deserialize;
-use serde_json::{Value, json};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashSet};
 use std::sync::Arc;
 use tokio::sync::broadcast::error::{RecvError, TryRecvError};
 
 /// `subjects=1,2,3` (default: all).
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
 pub struct LiveQuery {
-    /// Comma-separated subject ids; all subjects when absent.
+    /// Comma-separated subject ids (at most 10,000); all subjects when absent.
     pub subjects: Option<String>,
     /// The token, for browsers.
     pub token: Option<String>,
+}
+
+/// An operator's subscription: `None` is every subject.
+struct Filter(Option<HashSet<i64>>);
+
+impl Filter {
+    fn new(ids: Option<Vec<i64>>) -> Result<Filter, String> {
+        match ids {
+            Some(v) if v.len() > MAX_SUBSCRIPTION => Err(format!(
+                "subjects: at most {MAX_SUBSCRIPTION} ids (subscribe with null for every subject)"
+            )),
+            Some(v) => Ok(Filter(Some(v.into_iter().collect()))),
+            None => Ok(Filter(None)),
+        }
+    }
+    fn wants(&self, p: &Position) -> bool {
+        self.0.as_ref().is_none_or(|s| s.contains(&p.subject_id))
+    }
+    fn ids(&self) -> Option<Vec<i64>> {
+        self.0.as_ref().map(|s| {
+            let mut v: Vec<i64> = s.iter().copied().collect();
+            v.sort_unstable();
+            v
+        })
+    }
 }
 
 fn parse_subjects(s: &str) -> Result<Vec<i64>, String> {
@@ -38,120 +73,111 @@ fn parse_subjects(s: &str) -> Result<Vec<i64>, String> {
 }
 
 #[utoipa::path(get, path = "/api/v1/ws/live", tag = "live",
-    description = "WebSocket upgrade for operators. Messages: see the README, section \"Operator WebSocket\".",
+    description = "WebSocket upgrade for operators. Messages: see the README, section \"Operator WebSocket\", and openapi/websocket-messages.schema.json.",
     params(LiveQuery),
-    responses((status = 101, description = "Switching protocols"), (status = 400, body = ErrorBody),
+    responses((status = 101, description = "Switching protocols"),
+              (status = 400, body = ErrorBody, description = "A bad `subjects` list, or not a WebSocket upgrade request (`not_websocket`)"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn live_ws(
     State(state): State<Arc<AppState>>,
     auth: Auth,
-    Query(q): Query<LiveQuery>,
+    ApiQuery(q): ApiQuery<LiveQuery>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
     auth.require(&[Role::Operator, Role::Analyst])?;
-    let filter = match &q.subjects {
+    let ids = match &q.subjects {
         Some(s) => Some(parse_subjects(s).map_err(|m| ApiError::invalid("subjects", m))?),
         None => None,
     };
-    let ws = ws.map_err(super::ws_gateway::upgrade_error)?;
-    Ok(ws.on_upgrade(move |socket| connection(state, filter, socket)))
+    let filter = Filter::new(ids).map_err(|m| ApiError::invalid("subjects", m))?;
+    let ws = ws.map_err(upgrade_error)?;
+    Ok(ws
+        .max_message_size(MAX_OPERATOR_MESSAGE_BYTES)
+        .max_frame_size(MAX_OPERATOR_MESSAGE_BYTES)
+        .on_upgrade(move |socket| connection(state, filter, socket)))
 }
 
-fn position_msg(p: &Position) -> Value {
-    let mut v = serde_json::to_value(p).unwrap_or(Value::Null);
-    v["type"] = "estimate".into();
-    v
-}
-
-async fn send(socket: &mut WebSocket, v: &Value) -> bool {
-    socket
-        .send(Message::Text(v.to_string().into()))
-        .await
-        .is_ok()
-}
-
-async fn snapshot(state: &AppState, socket: &mut WebSocket, filter: &Option<Vec<i64>>) -> bool {
-    let positions = state.hub.latest_all(filter.as_deref());
+async fn snapshot(state: &AppState, socket: &mut WebSocket, filter: &Filter) -> bool {
+    let positions = state
+        .hub
+        .latest_all()
+        .into_iter()
+        .filter(|p| filter.wants(p))
+        .collect();
     send(
         socket,
-        &json!({"type": "snapshot", "subjects": filter, "positions": positions}),
+        to_text(&OperatorOut::Snapshot {
+            subjects: filter.ids(),
+            positions,
+        }),
     )
     .await
 }
 
-async fn connection(state: Arc<AppState>, mut filter: Option<Vec<i64>>, mut socket: WebSocket) {
+/// A new subscription from an operator's text frame, or the error to send back.
+fn subscription(text: &str) -> Result<Filter, ErrorMsg> {
+    let v: serde_json::Value = serde_json::from_str(text)
+        .map_err(|e| ErrorMsg::bad_message(format!("not JSON: {e}"), ""))?;
+    let m: OperatorIn = serde_path_to_error::deserialize(v).map_err(|e| {
+        let (field, message) = path_and_message(e);
+        ErrorMsg::bad_message(
+            format!(
+                "{message}; expected {{\"type\":\"subscribe\",\"subjects\":[ids] or null}}"
+            ),
+            if field.is_empty() { "type".into() } else { field },
+        )
+    })?;
+    let OperatorIn::Subscribe { subjects } = m;
+    Filter::new(subjects).map_err(|m| ErrorMsg::bad_message(m, "subjects"))
+}
+
+async fn connection(state: Arc<AppState>, filter: Filter, mut socket: WebSocket) {
+    state.metrics.operators_connected.inc();
+    serve_operator(&state, filter, &mut socket).await;
+    state.metrics.operators_connected.dec();
+}
+
+async fn serve_operator(state: &AppState, mut filter: Filter, socket: &mut WebSocket) {
     // Subscribe before the snapshot, so nothing falls between them.
     let mut rx = state.hub.subscribe();
     let mut shutdown = state.shutdown.clone();
-    if !snapshot(&state, &mut socket, &filter).await {
+    if !snapshot(state, socket, &filter).await {
         return;
     }
-    let wanted =
-        |f: &Option<Vec<i64>>, p: &Position| f.as_ref().is_none_or(|s| s.contains(&p.subject_id));
     loop {
         tokio::select! {
             _ = stopped(&mut shutdown) => {
-                let _ = socket.send(Message::Close(Some(CloseFrame { code: 1001, reason: "the service is shutting down".into() }))).await;
+                close_with(socket, close::GOING_AWAY, "the service is shutting down").await;
                 break;
             }
             m = socket.recv() => match m {
-                None | Some(Err(_)) | Some(Ok(Message::Close(_))) => break,
-                Some(Ok(Message::Text(t))) => {
-                    let v: Value = serde_json::from_str(t.as_str()).unwrap_or(Value::Null);
-                    if v.get("type").and_then(Value::as_str) != Some("subscribe") {
-                        let e = json!({"type": "error", "code": "bad_message", "message": "expected {\"type\":\"subscribe\",\"subjects\":[ids] or null}", "field": "type"});
-                        if !send(&mut socket, &e).await { break; }
-                        continue;
+                None | Some(Ok(Message::Close(_))) => break,
+                Some(Err(e)) => {
+                    if too_big(&e) {
+                        close_with(socket, close::TOO_BIG, "message over the size limit").await;
                     }
-                    filter = match v.get("subjects") {
-                        None | Some(Value::Null) => None,
-                        Some(Value::Array(a)) if a.iter().all(|x| x.as_i64().is_some()) => {
-                            Some(a.iter().filter_map(Value::as_i64).collect())
-                        }
-                        Some(_) => {
-                            let e = json!({"type": "error", "code": "bad_message", "message": "subjects: expected an array of subject ids or null", "field": "subjects"});
-                            if !send(&mut socket, &e).await { break; }
-                            continue;
-                        }
-                    };
-                    if !snapshot(&state, &mut socket, &filter).await { break; }
+                    break;
                 }
+                Some(Ok(Message::Text(t))) => match subscription(t.as_str()) {
+                    Ok(f) => {
+                        filter = f;
+                        if !snapshot(state, socket, &filter).await { break; }
+                    }
+                    Err(e) => {
+                        if !send(socket, to_text(&OperatorOut::Error(e))).await { break; }
+                    }
+                },
                 Some(Ok(_)) => {}
             },
             r = rx.recv() => match r {
                 Ok(p) => {
-                    if wanted(&filter, &p) && !send(&mut socket, &position_msg(&p)).await {
+                    if filter.wants(&p) && !send(socket, to_text(&OperatorOut::Estimate((*p).clone()))).await {
                         break;
                     }
                 }
                 Err(RecvError::Lagged(n)) => {
-                    // Skip ahead: drain what is queued, keep each subject's newest.
-                    let mut missed = n;
-                    let mut newest: BTreeMap<i64, Arc<Position>> = BTreeMap::new();
-                    loop {
-                        match rx.try_recv() {
-                            Ok(p) => {
-                                if wanted(&filter, &p) {
-                                    if newest.insert(p.subject_id, p).is_some() {
-                                        missed += 1;
-                                    }
-                                } else {
-                                    missed += 1;
-                                }
-                            }
-                            Err(TryRecvError::Lagged(m)) => missed += m,
-                            Err(_) => break,
-                        }
-                    }
-                    if !send(&mut socket, &json!({"type": "lagged", "missed": missed})).await {
-                        break;
-                    }
-                    let mut ok = true;
-                    for p in newest.values() {
-                        ok &= send(&mut socket, &position_msg(p)).await;
-                    }
-                    if !ok { break; }
+                    if !skip_ahead(state, socket, &filter, &mut rx, n).await { break; }
                 }
                 Err(RecvError::Closed) => break,
             },
@@ -159,7 +185,40 @@ async fn connection(state: Arc<AppState>, mut filter: Option<Vec<i64>>, mut sock
     }
 }
 
-/// Resolves once the service is stopping.
-async fn stopped(rx: &mut tokio::sync::watch::Receiver<bool>) {
-    let _ = rx.wait_for(|s| *s).await;
+/// After a lag: drain what is queued, keep each subject's newest, tell the operator how many it
+/// missed and send the newest of each.
+async fn skip_ahead(
+    state: &AppState,
+    socket: &mut WebSocket,
+    filter: &Filter,
+    rx: &mut tokio::sync::broadcast::Receiver<Arc<Position>>,
+    lagged: u64,
+) -> bool {
+    let mut missed = lagged;
+    let mut newest: BTreeMap<i64, Arc<Position>> = BTreeMap::new();
+    loop {
+        match rx.try_recv() {
+            Ok(p) => {
+                if filter.wants(&p) {
+                    if newest.insert(p.subject_id, p).is_some() {
+                        missed += 1;
+                    }
+                } else {
+                    missed += 1;
+                }
+            }
+            Err(TryRecvError::Lagged(m)) => missed += m,
+            Err(_) => break,
+        }
+    }
+    state.metrics.operator_lag_dropped.inc_by(missed);
+    if !send(socket, to_text(&OperatorOut::Lagged { missed })).await {
+        return false;
+    }
+    for p in newest.values() {
+        if !send(socket, to_text(&OperatorOut::Estimate((**p).clone()))).await {
+            return false;
+        }
+    }
+    true
 }

@@ -7,7 +7,7 @@ use crate::core::metrics::{TrialMetrics, downsample_indices, summarize};
 use crate::core::model::TranslationModel;
 use crate::core::session::{CaptureSession, SegmentLengths};
 use crate::formats::json::session_from_json;
-use crate::http::error::ApiError;
+use crate::service::error::{ServiceError, ServiceResult};
 use crate::storage::{Store, sha256_hex};
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -18,12 +18,12 @@ pub async fn load_sessions(
     store: &Store,
     subject_id: i64,
     ids: &[i64],
-) -> Result<Vec<CaptureSession>, ApiError> {
+) -> ServiceResult<Vec<CaptureSession>> {
     let subject = store.subject(subject_id).await?;
     let lengths: Option<SegmentLengths> = match &subject.segment_lengths {
         Some(v) => Some(
             serde_json::from_value(v.clone())
-                .map_err(|e| ApiError::internal(format!("stored segment lengths: {e}")))?,
+                .map_err(|e| ServiceError::internal(format!("stored segment lengths: {e}")))?,
         ),
         None => None,
     };
@@ -32,9 +32,9 @@ pub async fn load_sessions(
         let body = store
             .session_body(subject_id, id)
             .await
-            .map_err(|e| ApiError::from(e).with("field", format!("session_ids[{i}]")))?;
+            .map_err(|e| ServiceError::from(e).in_field(format!("session_ids[{i}]")))?;
         let mut s = session_from_json(&body)
-            .map_err(|e| ApiError::internal(format!("stored session {id}: {e}")))?;
+            .map_err(|e| ServiceError::internal(format!("stored session {id}: {e}")))?;
         if s.segment_lengths.is_none() {
             s.segment_lengths = lengths;
         }
@@ -48,7 +48,7 @@ pub async fn sessions_digest(
     store: &Store,
     subject_id: i64,
     ids: &[i64],
-) -> Result<String, ApiError> {
+) -> ServiceResult<String> {
     let mut all = String::new();
     for &id in ids {
         all.push_str(&store.session(subject_id, id).await?.digest);
@@ -121,12 +121,12 @@ pub fn evaluate(
     model: &TranslationModel,
     sessions: &[(i64, CaptureSession)],
     max_points: usize,
-) -> Result<EvaluationResult, ApiError> {
+) -> ServiceResult<EvaluationResult> {
     let mut out = Vec::with_capacity(sessions.len());
     let mut pairs = Vec::with_capacity(sessions.len());
     for (i, (id, s)) in sessions.iter().enumerate() {
         let e = evaluate_session(model, s).map_err(|err| {
-            ApiError::invalid(format!("session_ids[{i}]"), format!("session {id}: {err}"))
+            ServiceError::invalid(format!("session_ids[{i}]"), format!("session {id}: {err}"))
         })?;
         pairs.push((e.manifold_metrics.clone(), e.baseline_metrics.clone()));
         out.push(SessionEvaluation {
@@ -144,4 +144,74 @@ pub fn evaluate(
         sessions: out,
         summary: summarize(&pairs),
     })
+}
+
+/// What an evaluation is asked to do.
+#[derive(Clone, Debug, Serialize)]
+pub struct EvaluationInput {
+    pub subject_id: i64,
+    /// Default: the active version.
+    pub model_version: Option<i64>,
+    pub session_ids: Vec<i64>,
+    /// Points kept per curve (default [`DEFAULT_MAX_POINTS`]).
+    pub max_points: Option<usize>,
+}
+
+/// Default and largest number of points kept per curve.
+pub const DEFAULT_MAX_POINTS: usize = 1000;
+pub const LIMIT_MAX_POINTS: usize = 100_000;
+
+/// Runs an evaluation (off the async runtime) and stores it.
+pub async fn run_evaluation(
+    state: &super::AppState,
+    mut input: EvaluationInput,
+    idem: Option<&super::idempotency::IdemRequest>,
+) -> ServiceResult<crate::storage::EvaluationRow> {
+    let subject = state
+        .store
+        .subject(input.subject_id)
+        .await
+        .map_err(|e| ServiceError::from(e).in_field("subject_id"))?;
+    let version = match input.model_version {
+        Some(v) => v,
+        None => subject
+            .active_version
+            .ok_or_else(|| ServiceError::invalid("model_version", "the subject has no model yet"))?,
+    };
+    input.model_version = Some(version);
+    let max_points = input.max_points.unwrap_or(DEFAULT_MAX_POINTS);
+    if !(2..=LIMIT_MAX_POINTS).contains(&max_points) {
+        return Err(ServiceError::invalid(
+            "max_points",
+            format!("max_points must be 2 to {LIMIT_MAX_POINTS}"),
+        ));
+    }
+    input.max_points = Some(max_points);
+    super::jobs::check_session_ids(state, input.subject_id, &input.session_ids).await?;
+    state
+        .store
+        .model(input.subject_id, version)
+        .await
+        .map_err(|e| ServiceError::from(e).in_field("model_version"))?;
+    let model = state.model(input.subject_id, version).await?;
+    let sessions = load_sessions(&state.store, input.subject_id, &input.session_ids).await?;
+    let pairs: Vec<(i64, _)> = input.session_ids.iter().copied().zip(sessions).collect();
+    let result = tokio::task::spawn_blocking(move || evaluate(&model, &pairs, max_points))
+        .await
+        .map_err(|e| ServiceError::internal(format!("evaluation task: {e}")))??;
+    let to_json = |v: serde_json::Result<serde_json::Value>| {
+        v.map_err(|e| ServiceError::internal(e.to_string()))
+    };
+    let result = to_json(serde_json::to_value(&result))?;
+    let request = to_json(serde_json::to_value(&input))?;
+    Ok(state
+        .store
+        .insert_evaluation(
+            input.subject_id,
+            version,
+            &request,
+            &result,
+            idem.map(|r| &r.claim),
+        )
+        .await?)
 }

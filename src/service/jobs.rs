@@ -2,8 +2,11 @@
 //! (`spawn_blocking`), its progress kept in memory and its state in the database. Jobs left queued
 //! or running by a previous process are queued again at start-up.
 
-use super::{AppState, analysis};
+use super::error::{ServiceError, ServiceResult};
+use super::idempotency::IdemRequest;
+use super::{AppState, analysis, limits};
 use crate::core::model::{Stage, TrainParams};
+use crate::storage::{JobRow, JobStatus};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use tokio::sync::mpsc;
@@ -18,16 +21,21 @@ pub struct TrainJobRequest {
 /// The queue.
 pub struct Jobs {
     tx: mpsc::UnboundedSender<i64>,
+    /// The metrics' queue length gauge.
+    queued: prometheus_client::metrics::gauge::Gauge,
     /// Live progress of the running job: (fraction, stage).
     progress: Mutex<HashMap<i64, (f64, String)>>,
 }
 
 impl Jobs {
-    pub fn new() -> (Jobs, mpsc::UnboundedReceiver<i64>) {
+    pub fn new(
+        queued: prometheus_client::metrics::gauge::Gauge,
+    ) -> (Jobs, mpsc::UnboundedReceiver<i64>) {
         let (tx, rx) = mpsc::unbounded_channel();
         (
             Jobs {
                 tx,
+                queued,
                 progress: Mutex::new(HashMap::new()),
             },
             rx,
@@ -37,6 +45,7 @@ impl Jobs {
     /// Queues a job id.
     pub fn enqueue(&self, id: i64) {
         let _ = self.tx.send(id);
+        self.queued.inc();
     }
 
     /// In-memory progress of a running job.
@@ -58,6 +67,56 @@ impl Jobs {
     fn clear(&self, id: i64) {
         self.progress.lock().expect("progress lock").remove(&id);
     }
+}
+
+/// Queues a training job on sessions of a subject (each listed once, each the subject's own).
+pub async fn submit(
+    state: &AppState,
+    subject_id: i64,
+    request: TrainJobRequest,
+    idem: Option<&IdemRequest>,
+) -> ServiceResult<JobRow> {
+    state.store.subject(subject_id).await?;
+    check_session_ids(state, subject_id, &request.session_ids).await?;
+    let body = serde_json::to_value(&request).map_err(|e| ServiceError::internal(e.to_string()))?;
+    let row = state
+        .store
+        .create_job(subject_id, &body, idem.map(|r| &r.claim))
+        .await?;
+    state.jobs.enqueue(row.id);
+    Ok(row)
+}
+
+/// Session ids of a training or evaluation request: 1 to [`limits::MAX_SESSION_IDS`], no
+/// repeats, each a session of the subject.
+pub async fn check_session_ids(state: &AppState, subject_id: i64, ids: &[i64]) -> ServiceResult<()> {
+    if ids.is_empty() {
+        return Err(ServiceError::invalid(
+            "session_ids",
+            "at least one session is needed",
+        ));
+    }
+    if ids.len() > limits::MAX_SESSION_IDS {
+        return Err(ServiceError::invalid(
+            "session_ids",
+            format!("at most {} sessions", limits::MAX_SESSION_IDS),
+        ));
+    }
+    let mut seen = std::collections::HashSet::new();
+    for (i, sid) in ids.iter().enumerate() {
+        if !seen.insert(*sid) {
+            return Err(ServiceError::invalid(
+                format!("session_ids[{i}]"),
+                format!("session {sid} is listed twice"),
+            ));
+        }
+        state
+            .store
+            .session(subject_id, *sid)
+            .await
+            .map_err(|e| ServiceError::from(e).in_field(format!("session_ids[{i}]")))?;
+    }
+    Ok(())
 }
 
 fn stage_name(s: Stage) -> &'static str {
@@ -84,8 +143,37 @@ pub async fn run(
             id = rx.recv() => match id { Some(id) => id, None => break },
         };
         run_one(&state, id).await;
+        state.metrics.jobs_queued.dec();
     }
     tracing::debug!("job worker stopped");
+}
+
+/// Records a job's state, retrying a failing database for a while: a job must not stay
+/// "running" because one write failed (and if every retry fails, the next start queues it again).
+async fn record(
+    state: &AppState,
+    id: i64,
+    status: JobStatus,
+    stage: &str,
+    error: Option<&str>,
+    version: Option<i64>,
+) {
+    let progress = if status.is_final() { 1.0 } else { 0.0 };
+    let mut wait = std::time::Duration::from_millis(100);
+    for attempt in 1..=6 {
+        match state
+            .store
+            .update_job(id, status, progress, Some(stage), error, version)
+            .await
+        {
+            Ok(()) => return,
+            Err(e) => {
+                tracing::error!(job = id, attempt, error = %e, "recording the job's state failed");
+                tokio::time::sleep(wait).await;
+                wait *= 2;
+            }
+        }
+    }
 }
 
 async fn run_one(state: &Arc<AppState>, id: i64) {
@@ -96,31 +184,48 @@ async fn run_one(state: &Arc<AppState>, id: i64) {
             return;
         }
     };
-    if job.status == "done" || job.status == "failed" {
+    if job.status.is_final() {
         return;
     }
     tracing::info!(job = id, subject = job.subject_id, "training started");
-    let _ = state
-        .store
-        .update_job(id, "running", 0.0, Some("loading"), None, None)
-        .await;
+    let started = std::time::Instant::now();
+    record(state, id, JobStatus::Running, "loading", None, None).await;
     state.jobs.set_progress(id, 0.0, "loading");
     let result = train_job(state, id, job.subject_id, &job.request).await;
     state.jobs.clear(id);
+    let (status, label) = match &result {
+        Ok(_) => (JobStatus::Done, "done"),
+        Err(_) => (JobStatus::Failed, "failed"),
+    };
+    state
+        .metrics
+        .jobs
+        .get_or_create(&super::metrics::JobLabels {
+            status: label.into(),
+        })
+        .inc();
+    state
+        .metrics
+        .job_duration
+        .get_or_create(&super::metrics::JobLabels {
+            status: label.into(),
+        })
+        .observe(started.elapsed().as_secs_f64());
     match result {
         Ok(version) => {
             tracing::info!(job = id, version, "training done");
-            let _ = state
-                .store
-                .update_job(id, "done", 1.0, Some("done"), None, Some(version))
-                .await;
+            record(state, id, status, "done", None, Some(version)).await;
         }
-        Err(msg) => {
-            tracing::warn!(job = id, error = %msg, "training failed");
-            let _ = state
-                .store
-                .update_job(id, "failed", 1.0, Some("failed"), Some(&msg), None)
-                .await;
+        Err(e) => {
+            let msg = match &e {
+                ServiceError::Internal(_) | ServiceError::Store(_) => {
+                    tracing::error!(job = id, error = %e, "training failed");
+                    "internal error; the cause is in the service log".to_string()
+                }
+                other => other.to_string(),
+            };
+            tracing::warn!(job = id, error = %e, "training failed");
+            record(state, id, status, "failed", Some(&msg), None).await;
         }
     }
 }
@@ -130,15 +235,11 @@ async fn train_job(
     id: i64,
     subject_id: i64,
     request: &serde_json::Value,
-) -> Result<i64, String> {
-    let req: TrainJobRequest =
-        serde_json::from_value(request.clone()).map_err(|e| format!("request: {e}"))?;
-    let sessions = analysis::load_sessions(&state.store, subject_id, &req.session_ids)
-        .await
-        .map_err(|e| e.message)?;
-    let digest = analysis::sessions_digest(&state.store, subject_id, &req.session_ids)
-        .await
-        .map_err(|e| e.message)?;
+) -> ServiceResult<i64> {
+    let req: TrainJobRequest = serde_json::from_value(request.clone())
+        .map_err(|e| ServiceError::internal(format!("stored job request: {e}")))?;
+    let sessions = analysis::load_sessions(&state.store, subject_id, &req.session_ids).await?;
+    let digest = analysis::sessions_digest(&state.store, subject_id, &req.session_ids).await?;
     let st = state.clone();
     let params = req.params.clone();
     let model = tokio::task::spawn_blocking(move || {
@@ -148,21 +249,30 @@ async fn train_job(
         })
     })
     .await
-    .map_err(|e| format!("training task: {e}"))?
-    .map_err(|e| e.to_string())?;
+    .map_err(|e| ServiceError::internal(format!("training task: {e}")))?
+    .map_err(|e| ServiceError::invalid("session_ids", format!("training: {e}")))?;
+    // Never store a model that could not be tracked with (e.g. a non-finite number).
+    model.validate().map_err(|e| {
+        ServiceError::invalid(
+            "session_ids",
+            format!("training produced an unusable model: {e}"),
+        )
+    })?;
+    let json = |v: serde_json::Result<serde_json::Value>| {
+        v.map_err(|e| ServiceError::internal(e.to_string()))
+    };
     let row = state
         .store
         .insert_model(
             subject_id,
-            &serde_json::to_value(&model.params).map_err(|e| e.to_string())?,
-            &serde_json::to_value(&model.summary).map_err(|e| e.to_string())?,
+            &json(serde_json::to_value(&model.params))?,
+            &json(serde_json::to_value(&model.summary))?,
             &digest,
             &model.to_json(),
             &req.session_ids,
             Some(id),
         )
-        .await
-        .map_err(|e| e.to_string())?;
+        .await?;
     Ok(row.version)
 }
 

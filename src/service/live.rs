@@ -7,9 +7,11 @@
 
 use crate::core::model::TranslationModel;
 use crate::core::tracker::{Estimate, Tracker};
-use crate::storage::{EstimateRow, Store};
+use super::metrics::Metrics;
+use crate::storage::{CheckpointRow, EstimateRow, Store};
 use serde::Serialize;
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicI64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
 use tokio::sync::{broadcast, mpsc, oneshot};
@@ -17,8 +19,12 @@ use utoipa::ToSchema;
 
 /// Capacity of the operators' broadcast channel, in estimates.
 pub const LIVE_CAPACITY: usize = 4096;
-/// Largest batch the writer puts in one transaction.
+/// Estimates the writer gathers for one transaction (a unit is never split, so a batch may end
+/// one message's worth above this).
 const WRITE_BATCH: usize = 2048;
+/// Gateway messages queued for the writer at most: with single samples 65,536 estimates, about
+/// half a second of 1000 gateways at 100 Hz, before gateways wait for the database.
+const WRITER_QUEUE: usize = 1 << 16;
 
 /// A subject's position as the service reports it.
 #[derive(Clone, Debug, PartialEq, Serialize, ToSchema)]
@@ -86,6 +92,9 @@ pub struct StreamCore {
     pub next_seq: i64,
     pub last: Option<Position>,
     pub owner: u64,
+    /// The newest seq of this stream that is stored (with its checkpoint); -1 when none is.
+    /// Written by the writer after each commit, read for every reply to the gateway.
+    pub durable: Arc<AtomicI64>,
 }
 
 impl StreamCore {
@@ -110,8 +119,19 @@ impl StreamCore {
     }
 }
 
+/// A checkpoint to write with a unit of estimates.
+pub struct Checkpoint {
+    pub stream_id: String,
+    pub seq: i64,
+    /// JSON of the tracker's state after `seq`.
+    pub state: String,
+    pub durable: Arc<AtomicI64>,
+}
+
 enum WriterMsg {
-    Estimate(EstimateRow),
+    /// One gateway message's estimates and the stream's checkpoint after them; a unit is never
+    /// split across transactions, so a stored checkpoint always matches the newest stored seq.
+    Unit(Vec<EstimateRow>, Checkpoint),
     Flush(oneshot::Sender<()>),
 }
 
@@ -129,10 +149,11 @@ impl LiveHub {
     pub fn start(
         store: Store,
         latest: Vec<Position>,
+        metrics: Arc<Metrics>,
     ) -> (Arc<LiveHub>, tokio::task::JoinHandle<()>) {
         let (live, _) = broadcast::channel(LIVE_CAPACITY);
-        let (writer, rx) = mpsc::channel(1 << 16);
-        let handle = tokio::spawn(run_writer(store, rx));
+        let (writer, rx) = mpsc::channel(WRITER_QUEUE);
+        let handle = tokio::spawn(run_writer(store, rx, metrics));
         let hub = LiveHub {
             live,
             latest: RwLock::new(latest.into_iter().map(|p| (p.subject_id, p)).collect()),
@@ -170,17 +191,26 @@ impl LiveHub {
         self.streams.lock().expect("streams lock").remove(id);
     }
 
-    /// Publishes a new position: latest map, operators, writer. Waits only if the writer's queue
-    /// (65,536 estimates) is full, never for an operator.
-    pub async fn publish(&self, p: Position) {
-        let row = p.row();
+    /// Publishes one gateway message's positions: latest map, operators, and the writer with the
+    /// stream's checkpoint after the last of them. Waits only if the writer's queue (WRITER_QUEUE
+    /// units) is full, never for an operator.
+    pub async fn publish(&self, positions: Vec<Position>, checkpoint: Checkpoint) {
+        let Some(last) = positions.last() else { return };
         self.latest
             .write()
             .expect("latest lock")
-            .insert(p.subject_id, p.clone());
-        let _ = self.live.send(Arc::new(p));
-        if self.writer.send(WriterMsg::Estimate(row)).await.is_err() {
-            tracing::error!("estimate writer has stopped; estimate not stored");
+            .insert(last.subject_id, last.clone());
+        let rows: Vec<EstimateRow> = positions.iter().map(Position::row).collect();
+        for p in positions {
+            let _ = self.live.send(Arc::new(p));
+        }
+        if self
+            .writer
+            .send(WriterMsg::Unit(rows, checkpoint))
+            .await
+            .is_err()
+        {
+            tracing::error!("estimate writer has stopped; estimates not stored");
         }
     }
 
@@ -201,16 +231,17 @@ impl LiveHub {
             .cloned()
     }
 
-    /// The latest position of every subject (optionally only some), by subject id.
-    pub fn latest_all(&self, only: Option<&[i64]>) -> Vec<Position> {
+    /// The latest position of every subject, by subject id.
+    pub fn latest_all(&self) -> Vec<Position> {
         let map = self.latest.read().expect("latest lock");
-        let mut v: Vec<Position> = map
-            .values()
-            .filter(|p| only.is_none_or(|s| s.contains(&p.subject_id)))
-            .cloned()
-            .collect();
+        let mut v: Vec<Position> = map.values().cloned().collect();
         v.sort_by_key(|p| p.subject_id);
         v
+    }
+
+    /// Gateway messages waiting for the writer.
+    pub fn writer_queue_depth(&self) -> usize {
+        self.writer.max_capacity() - self.writer.capacity()
     }
 
     /// Forgets a deleted subject.
@@ -232,15 +263,20 @@ impl LiveHub {
     }
 }
 
-async fn run_writer(store: Store, mut rx: mpsc::Receiver<WriterMsg>) {
+async fn run_writer(store: Store, mut rx: mpsc::Receiver<WriterMsg>, metrics: Arc<Metrics>) {
     let mut batch: Vec<EstimateRow> = Vec::with_capacity(WRITE_BATCH);
+    // The newest checkpoint per stream in the batch.
+    let mut checkpoints: HashMap<String, Checkpoint> = HashMap::new();
     let mut waiting: Vec<oneshot::Sender<()>> = Vec::new();
     while let Some(first) = rx.recv().await {
         let mut next = Some(first);
         // Take what is queued, up to a batch; give a burst a moment to fill the batch.
         loop {
             match next.take() {
-                Some(WriterMsg::Estimate(r)) => batch.push(r),
+                Some(WriterMsg::Unit(rows, c)) => {
+                    batch.extend(rows);
+                    checkpoints.insert(c.stream_id.clone(), c);
+                }
                 Some(WriterMsg::Flush(tx)) => waiting.push(tx),
                 None => {}
             }
@@ -258,11 +294,28 @@ async fn run_writer(store: Store, mut rx: mpsc::Receiver<WriterMsg>) {
                 Err(_) => break,
             }
         }
-        if !batch.is_empty() {
-            if let Err(e) = store.insert_estimates(&batch).await {
-                tracing::error!(error = %e, n = batch.len(), "storing estimates failed");
+        if !batch.is_empty() || !checkpoints.is_empty() {
+            let rows: Vec<CheckpointRow> = checkpoints
+                .values()
+                .map(|c| CheckpointRow {
+                    stream_id: c.stream_id.clone(),
+                    seq: c.seq,
+                    state: c.state.clone(),
+                })
+                .collect();
+            match store.insert_estimates(&batch, &rows).await {
+                Ok(()) => {
+                    metrics.estimates_stored.inc_by(batch.len() as u64);
+                    for c in checkpoints.values() {
+                        c.durable.fetch_max(c.seq, Ordering::Release);
+                    }
+                }
+                // The gateways are never told these are durable, so they keep the samples and
+                // replay them after a reconnect.
+                Err(e) => tracing::error!(error = %e, n = batch.len(), "storing estimates failed"),
             }
             batch.clear();
+            checkpoints.clear();
         }
         for w in waiting.drain(..) {
             let _ = w.send(());

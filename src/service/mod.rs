@@ -2,13 +2,19 @@
 //! tokens, the training queue, live tracking, uploads and evaluations.
 
 pub mod analysis;
+pub mod error;
+pub mod gateway;
+pub mod idempotency;
 pub mod ingest;
 pub mod jobs;
+pub mod limits;
 pub mod live;
+pub mod messages;
+pub mod metrics;
 
 use crate::core::model::TranslationModel;
-use crate::http::error::ApiError;
-use crate::storage::{Role, Store, sha256_hex};
+use crate::storage::{IdemClaim, Role, Store, sha256_hex};
+use error::{ServiceError, ServiceResult};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
@@ -21,6 +27,12 @@ pub struct AppState {
     models: Mutex<HashMap<(i64, i64), Arc<TranslationModel>>>,
     /// Set to true when the service is stopping; long-lived connections close on it.
     pub shutdown: tokio::sync::watch::Receiver<bool>,
+    pub metrics: Arc<metrics::Metrics>,
+    /// Bounds the CPU-heavy uploads (parsing, virtual sensors) running at once; see
+    /// [`ingest::HEAVY_UPLOADS`].
+    pub uploads: Arc<tokio::sync::Semaphore>,
+    /// SHA-256 of the metrics token (`--metrics-token`), which may read `/metrics`.
+    pub metrics_token: Option<String>,
 }
 
 impl AppState {
@@ -29,6 +41,7 @@ impl AppState {
         hub: Arc<live::LiveHub>,
         jobs: jobs::Jobs,
         shutdown: tokio::sync::watch::Receiver<bool>,
+        metrics: Arc<metrics::Metrics>,
     ) -> AppState {
         AppState {
             store,
@@ -36,15 +49,15 @@ impl AppState {
             jobs,
             models: Mutex::new(HashMap::new()),
             shutdown,
+            metrics,
+            uploads: Arc::new(tokio::sync::Semaphore::new(ingest::HEAVY_UPLOADS)),
+            metrics_token: None,
         }
     }
 
-    /// A model version, parsed once.
-    pub async fn model(
-        &self,
-        subject_id: i64,
-        version: i64,
-    ) -> Result<Arc<TranslationModel>, ApiError> {
+    /// A model version, parsed and checked once (a stored model that fails its checks, e.g. one
+    /// with a non-finite number, is an internal error, never tracked with).
+    pub async fn model(&self, subject_id: i64, version: i64) -> ServiceResult<Arc<TranslationModel>> {
         if let Some(m) = self
             .models
             .lock()
@@ -54,10 +67,13 @@ impl AppState {
             return Ok(m.clone());
         }
         let body = self.store.model_body(subject_id, version).await?;
-        let m = Arc::new(
-            TranslationModel::from_json(&body)
-                .map_err(|e| ApiError::internal(format!("stored model: {e}")))?,
-        );
+        let m = TranslationModel::from_json(&body).map_err(|e| {
+            ServiceError::internal(format!("stored model {subject_id}/{version}: {e}"))
+        })?;
+        m.validate().map_err(|e| {
+            ServiceError::internal(format!("stored model {subject_id}/{version}: {e}"))
+        })?;
+        let m = Arc::new(m);
         self.models
             .lock()
             .expect("models lock")
@@ -74,6 +90,19 @@ impl AppState {
     }
 }
 
+/// Makes a model version the one live tracking uses, once it has passed its checks (a stored
+/// model that fails them, e.g. with a non-finite number, is refused with a conflict).
+pub async fn activate(state: &AppState, subject_id: i64, version: i64) -> ServiceResult<()> {
+    state.store.model(subject_id, version).await?;
+    if let Err(e) = state.model(subject_id, version).await {
+        return Err(ServiceError::Conflict(format!(
+            "model version {version} cannot be tracked with: {e}"
+        )));
+    }
+    state.store.activate(subject_id, version).await?;
+    Ok(())
+}
+
 /// A new random token: `pt_` and 64 hex digits (256 bits from the OS).
 pub fn new_token() -> String {
     let mut b = [0u8; 32];
@@ -87,17 +116,40 @@ pub fn token_hash(token: &str) -> String {
     sha256_hex(token.as_bytes())
 }
 
-/// Creates a token and returns the secret (shown once; only its hash is stored).
+/// Creates a token and returns the secret (shown once; only its hash is stored). With an
+/// idempotency claim, the secret is kept sealed in the claim's record (see
+/// [`idempotency::seal`]) so that a retry can be answered with it.
 pub async fn create_token(
     store: &Store,
     role: Role,
     subjects: &[i64],
     label: Option<&str>,
-) -> Result<String, crate::storage::StoreError> {
+    idem: Option<(&IdemClaim, &idempotency::SealKey)>,
+) -> ServiceResult<String> {
+    if role != Role::Gateway && !subjects.is_empty() {
+        return Err(ServiceError::invalid(
+            "subjects",
+            "only gateway tokens are bound to subjects",
+        ));
+    }
+    if subjects.len() > limits::MAX_TOKEN_SUBJECTS {
+        return Err(ServiceError::invalid(
+            "subjects",
+            format!("at most {} subjects per token", limits::MAX_TOKEN_SUBJECTS),
+        ));
+    }
+    if let Some(l) = label {
+        limits::check_name("label", l)?;
+    }
     let token = new_token();
+    let claim = idem.map(|(c, key)| IdemClaim {
+        extra: serde_json::json!({ "sealed_token": idempotency::seal(key, &token) }),
+        ..c.clone()
+    });
     store
-        .insert_token(&token_hash(&token), role, subjects, label)
-        .await?;
+        .insert_token(&token_hash(&token), role, subjects, label, claim.as_ref())
+        .await
+        .map_err(|e| ServiceError::from(e).in_field("subjects"))?;
     Ok(token)
 }
 

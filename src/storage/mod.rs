@@ -23,6 +23,9 @@ pub enum StoreError {
     Migrate(#[from] sqlx::migrate::MigrateError),
     #[error("stored JSON: {0}")]
     Json(#[from] serde_json::Error),
+    /// Another request holds this `Idempotency-Key` (its creating transaction committed first).
+    #[error("the idempotency key is taken")]
+    KeyTaken,
 }
 
 type Result<T> = std::result::Result<T, StoreError>;
@@ -160,12 +163,50 @@ pub struct ModelRow {
     pub created_at: i64,
 }
 
+/// Where a training job is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    Queued,
+    Running,
+    Done,
+    Failed,
+}
+
+impl JobStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Done => "done",
+            JobStatus::Failed => "failed",
+        }
+    }
+    /// Done or failed: the job will not run again.
+    pub fn is_final(self) -> bool {
+        matches!(self, JobStatus::Done | JobStatus::Failed)
+    }
+}
+
+impl FromStr for JobStatus {
+    type Err = StoreError;
+    fn from_str(s: &str) -> Result<JobStatus> {
+        match s {
+            "queued" => Ok(JobStatus::Queued),
+            "running" => Ok(JobStatus::Running),
+            "done" => Ok(JobStatus::Done),
+            "failed" => Ok(JobStatus::Failed),
+            other => Err(StoreError::Conflict(format!("stored job status {other:?}"))),
+        }
+    }
+}
+
 /// A job row.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct JobRow {
     pub id: i64,
     pub subject_id: i64,
-    pub status: String,
+    pub status: JobStatus,
     pub progress: f64,
     pub stage: Option<String>,
     pub error: Option<String>,
@@ -193,6 +234,43 @@ pub struct StreamRow {
     pub subject_id: i64,
     pub model_version: i64,
     pub closed: bool,
+    /// What `open` asked for (JSON), `None` for streams opened before schema version 2.
+    pub initial: Option<String>,
+    /// Every estimate with `seq <= durable_seq` is stored; -1 when none is.
+    pub durable_seq: i64,
+    /// The tracker's state after estimate `durable_seq` (JSON), where one was written.
+    pub checkpoint: Option<String>,
+}
+
+/// A stream's tracker checkpoint, written with the estimates up to `seq`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CheckpointRow {
+    pub stream_id: String,
+    pub seq: i64,
+    pub state: String,
+}
+
+/// An `Idempotency-Key` claimed by a creating request: written in the same transaction as what
+/// it creates.
+#[derive(Clone, Debug, PartialEq)]
+pub struct IdemClaim {
+    pub token_id: i64,
+    pub key: String,
+    pub route: String,
+    pub fingerprint: String,
+    /// Kept with the created ids in the record (e.g. a sealed token secret).
+    pub extra: serde_json::Value,
+}
+
+/// A stored `Idempotency-Key` record.
+#[derive(Clone, Debug, PartialEq)]
+pub struct IdemRecord {
+    pub route: String,
+    pub fingerprint: String,
+    /// The created ids (and the claim's extra), set when the creating transaction committed.
+    pub resource: Option<serde_json::Value>,
+    /// The first answer, once it was sent.
+    pub response: Option<(u16, String)>,
 }
 
 /// One stored estimate.
@@ -264,6 +342,85 @@ impl Store {
         Ok((mode, fk == 1))
     }
 
+    // ----- idempotency -----
+
+    /// Records an idempotency claim with what the transaction created.
+    async fn claim(
+        tx: &mut sqlx::Transaction<'static, sqlx::Sqlite>,
+        claim: Option<&IdemClaim>,
+        mut resource: serde_json::Value,
+    ) -> Result<()> {
+        let Some(c) = claim else { return Ok(()) };
+        if let (Some(r), Some(extra)) = (resource.as_object_mut(), c.extra.as_object()) {
+            for (k, v) in extra {
+                r.insert(k.clone(), v.clone());
+            }
+        }
+        let res = sqlx::query(
+            "INSERT INTO idempotency (token_id, key, route, fingerprint, resource, created_at) \
+             VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(c.token_id)
+        .bind(&c.key)
+        .bind(&c.route)
+        .bind(&c.fingerprint)
+        .bind(resource.to_string())
+        .bind(now_ms())
+        .execute(&mut **tx)
+        .await;
+        match res {
+            Ok(_) => Ok(()),
+            Err(sqlx::Error::Database(d)) if d.is_unique_violation() => Err(StoreError::KeyTaken),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// The record of an idempotency key of a token.
+    pub async fn idem_record(&self, token_id: i64, key: &str) -> Result<Option<IdemRecord>> {
+        let row = sqlx::query(
+            "SELECT route, fingerprint, resource, status, response FROM idempotency \
+             WHERE token_id = ? AND key = ?",
+        )
+        .bind(token_id)
+        .bind(key)
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some(r) = row else { return Ok(None) };
+        let resource: Option<String> = r.get(2);
+        let status: Option<i64> = r.get(3);
+        let response: Option<String> = r.get(4);
+        Ok(Some(IdemRecord {
+            route: r.get(0),
+            fingerprint: r.get(1),
+            resource: resource.as_deref().map(json_col).transpose()?,
+            response: status.zip(response).map(|(s, b)| (s as u16, b)),
+        }))
+    }
+
+    /// Keeps the first answer of an idempotent request.
+    pub async fn idem_answer(&self, token_id: i64, key: &str, status: u16, body: &str) -> Result<()> {
+        sqlx::query(
+            "UPDATE idempotency SET status = ?, response = ? WHERE token_id = ? AND key = ? \
+             AND status IS NULL",
+        )
+        .bind(status as i64)
+        .bind(body)
+        .bind(token_id)
+        .bind(key)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Forgets idempotency records older than `max_age_ms`.
+    pub async fn idem_purge(&self, max_age_ms: i64) -> Result<u64> {
+        Ok(sqlx::query("DELETE FROM idempotency WHERE created_at < ?")
+            .bind(now_ms() - max_age_ms)
+            .execute(&self.pool)
+            .await?
+            .rows_affected())
+    }
+
     // ----- tokens -----
 
     /// Number of tokens.
@@ -280,17 +437,33 @@ impl Store {
         role: Role,
         subjects: &[i64],
         label: Option<&str>,
+        idem: Option<&IdemClaim>,
+    ) -> Result<i64> {
+        self.insert_token_with(hash, role, subjects, label, idem, false)
+            .await
+    }
+
+    async fn insert_token_with(
+        &self,
+        hash: &str,
+        role: Role,
+        subjects: &[i64],
+        label: Option<&str>,
+        idem: Option<&IdemClaim>,
+        unshown: bool,
     ) -> Result<i64> {
         let mut tx = self.write_tx().await?;
-        let id =
-            sqlx::query("INSERT INTO tokens (hash, role, label, created_at) VALUES (?, ?, ?, ?)")
-                .bind(hash)
-                .bind(role.as_str())
-                .bind(label)
-                .bind(now_ms())
-                .execute(&mut *tx)
-                .await?
-                .last_insert_rowid();
+        let id = sqlx::query(
+            "INSERT INTO tokens (hash, role, label, created_at, unshown) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(hash)
+        .bind(role.as_str())
+        .bind(label)
+        .bind(now_ms())
+        .bind(unshown as i64)
+        .execute(&mut *tx)
+        .await?
+        .last_insert_rowid();
         for s in subjects {
             let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM subjects WHERE id = ?")
                 .bind(s)
@@ -305,8 +478,45 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
         }
+        Self::claim(&mut tx, idem, serde_json::json!({ "token_id": id })).await?;
         tx.commit().await?;
         Ok(id)
+    }
+
+    /// Creates the first admin token, marked unshown, replacing an earlier first admin token
+    /// that was never shown. Returns `None` (creating nothing) when other tokens exist.
+    pub async fn first_admin_token(&self, hash: &str) -> Result<Option<i64>> {
+        let mut tx = self.write_tx().await?;
+        sqlx::query("DELETE FROM tokens WHERE unshown = 1")
+            .execute(&mut *tx)
+            .await?;
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM tokens")
+            .fetch_one(&mut *tx)
+            .await?;
+        if n > 0 {
+            tx.commit().await?;
+            return Ok(None);
+        }
+        let id = sqlx::query(
+            "INSERT INTO tokens (hash, role, label, created_at, unshown) \
+             VALUES (?, 'admin', 'first admin', ?, 1)",
+        )
+        .bind(hash)
+        .bind(now_ms())
+        .execute(&mut *tx)
+        .await?
+        .last_insert_rowid();
+        tx.commit().await?;
+        Ok(Some(id))
+    }
+
+    /// Records that a token's secret was shown.
+    pub async fn token_shown(&self, id: i64) -> Result<()> {
+        sqlx::query("UPDATE tokens SET unshown = 0 WHERE id = ?")
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
     }
 
     /// The token with this hash, if any.
@@ -355,8 +565,10 @@ impl Store {
         name: &str,
         metadata: &serde_json::Value,
         segment_lengths: Option<&serde_json::Value>,
+        idem: Option<&IdemClaim>,
     ) -> Result<SubjectRow> {
         let now = now_ms();
+        let mut tx = self.write_tx().await?;
         let id = sqlx::query(
             "INSERT INTO subjects (name, metadata, segment_lengths, created_at, updated_at) \
              VALUES (?, ?, ?, ?, ?)",
@@ -366,9 +578,11 @@ impl Store {
         .bind(segment_lengths.map(|v| v.to_string()))
         .bind(now)
         .bind(now)
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await?
         .last_insert_rowid();
+        Self::claim(&mut tx, idem, serde_json::json!({ "subject_id": id })).await?;
+        tx.commit().await?;
         self.subject(id).await
     }
 
@@ -482,6 +696,7 @@ impl Store {
         &self,
         subject_id: i64,
         sessions: &[NewSession],
+        idem: Option<&IdemClaim>,
     ) -> Result<Vec<SessionRow>> {
         let mut tx = self.write_tx().await?;
         let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM subjects WHERE id = ?")
@@ -515,9 +730,20 @@ impl Store {
             .last_insert_rowid();
             ids.push(id);
         }
+        Self::claim(
+            &mut tx,
+            idem,
+            serde_json::json!({ "subject_id": subject_id, "session_ids": ids }),
+        )
+        .await?;
         tx.commit().await?;
-        let mut out = Vec::new();
-        for id in ids {
+        self.sessions_by_id(subject_id, &ids).await
+    }
+
+    /// Sessions of a subject by id, in the given order.
+    pub async fn sessions_by_id(&self, subject_id: i64, ids: &[i64]) -> Result<Vec<SessionRow>> {
+        let mut out = Vec::with_capacity(ids.len());
+        for &id in ids {
             out.push(self.session(subject_id, id).await?);
         }
         Ok(out)
@@ -725,7 +951,7 @@ impl Store {
         Ok(JobRow {
             id: row.get(0),
             subject_id: row.get(1),
-            status: row.get(2),
+            status: row.get::<&str, _>(2).parse()?,
             progress: row.get(3),
             stage: row.get(4),
             error: row.get(5),
@@ -736,8 +962,14 @@ impl Store {
         })
     }
 
-    pub async fn create_job(&self, subject_id: i64, request: &serde_json::Value) -> Result<JobRow> {
+    pub async fn create_job(
+        &self,
+        subject_id: i64,
+        request: &serde_json::Value,
+        idem: Option<&IdemClaim>,
+    ) -> Result<JobRow> {
         let now = now_ms();
+        let mut tx = self.write_tx().await?;
         let id = sqlx::query(
             "INSERT INTO jobs (subject_id, status, request, created_at, updated_at) \
              VALUES (?, 'queued', ?, ?, ?)",
@@ -746,9 +978,11 @@ impl Store {
         .bind(request.to_string())
         .bind(now)
         .bind(now)
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await?
         .last_insert_rowid();
+        Self::claim(&mut tx, idem, serde_json::json!({ "job_id": id })).await?;
+        tx.commit().await?;
         self.job(id).await
     }
 
@@ -779,7 +1013,7 @@ impl Store {
     pub async fn update_job(
         &self,
         id: i64,
-        status: &str,
+        status: JobStatus,
         progress: f64,
         stage: Option<&str>,
         error: Option<&str>,
@@ -789,7 +1023,7 @@ impl Store {
             "UPDATE jobs SET status = ?, progress = ?, stage = ?, error = ?, model_version = ?, \
              updated_at = ? WHERE id = ?",
         )
-        .bind(status)
+        .bind(status.as_str())
         .bind(progress)
         .bind(stage)
         .bind(error)
@@ -820,7 +1054,9 @@ impl Store {
         model_version: i64,
         request: &serde_json::Value,
         result: &serde_json::Value,
+        idem: Option<&IdemClaim>,
     ) -> Result<EvaluationRow> {
+        let mut tx = self.write_tx().await?;
         let id = sqlx::query(
             "INSERT INTO evaluations (subject_id, model_version, request, result, created_at) \
              VALUES (?, ?, ?, ?, ?)",
@@ -830,9 +1066,11 @@ impl Store {
         .bind(request.to_string())
         .bind(result.to_string())
         .bind(now_ms())
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await?
         .last_insert_rowid();
+        Self::claim(&mut tx, idem, serde_json::json!({ "evaluation_id": id })).await?;
+        tx.commit().await?;
         self.evaluation(id).await
     }
 
@@ -863,30 +1101,44 @@ impl Store {
 
     // ----- streams and estimates -----
 
-    pub async fn insert_stream(&self, id: &str, subject_id: i64, model_version: i64) -> Result<()> {
+    /// A new stream; `initial` is what `open` asked for (JSON).
+    pub async fn insert_stream(
+        &self,
+        id: &str,
+        subject_id: i64,
+        model_version: i64,
+        initial: &str,
+    ) -> Result<()> {
         sqlx::query(
-            "INSERT INTO streams (id, subject_id, model_version, created_at) VALUES (?, ?, ?, ?)",
+            "INSERT INTO streams (id, subject_id, model_version, created_at, initial) \
+             VALUES (?, ?, ?, ?, ?)",
         )
         .bind(id)
         .bind(subject_id)
         .bind(model_version)
         .bind(now_ms())
+        .bind(initial)
         .execute(&self.pool)
         .await?;
         Ok(())
     }
 
     pub async fn stream(&self, id: &str) -> Result<Option<StreamRow>> {
-        let row =
-            sqlx::query("SELECT id, subject_id, model_version, closed FROM streams WHERE id = ?")
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?;
+        let row = sqlx::query(
+            "SELECT id, subject_id, model_version, closed, initial, durable_seq, checkpoint \
+             FROM streams WHERE id = ?",
+        )
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
         Ok(row.map(|r| StreamRow {
             id: r.get(0),
             subject_id: r.get(1),
             model_version: r.get(2),
             closed: r.get::<i64, _>(3) != 0,
+            initial: r.get(4),
+            durable_seq: r.get(5),
+            checkpoint: r.get(6),
         }))
     }
 
@@ -898,12 +1150,25 @@ impl Store {
         Ok(())
     }
 
-    /// Writes estimates in one transaction.
-    pub async fn insert_estimates(&self, rows: &[EstimateRow]) -> Result<()> {
-        if rows.is_empty() {
+    /// Writes estimates and the streams' checkpoints in one transaction: a checkpoint is
+    /// durable exactly when the estimates up to its seq are.
+    pub async fn insert_estimates(
+        &self,
+        rows: &[EstimateRow],
+        checkpoints: &[CheckpointRow],
+    ) -> Result<()> {
+        if rows.is_empty() && checkpoints.is_empty() {
             return Ok(());
         }
         let mut tx = self.write_tx().await?;
+        for c in checkpoints {
+            sqlx::query("UPDATE streams SET durable_seq = ?, checkpoint = ? WHERE id = ?")
+                .bind(c.seq)
+                .bind(&c.state)
+                .bind(&c.stream_id)
+                .execute(&mut *tx)
+                .await?;
+        }
         // Multi-row statements of up to 64 rows (10 parameters each, under SQLite's limit).
         for chunk in rows.chunks(64) {
             let mut sql = String::from(
@@ -980,18 +1245,23 @@ impl Store {
     }
 
     /// A subject's estimates with `from <= t <= to` (each bound optional), optionally of one
-    /// stream, in the order they were made.
+    /// stream, in the order they were made, thinned to the indices `pick(total)` returns
+    /// (ascending). Returns the total in range and the picked rows. Rows are streamed from the
+    /// database, so memory is bounded by what is picked, not by the history's length; the count
+    /// and the rows read the same snapshot (rows up to the largest id counted).
     pub async fn track(
         &self,
         subject_id: i64,
         stream_id: Option<&str>,
         from: Option<f64>,
         to: Option<f64>,
-    ) -> Result<Vec<EstimateRow>> {
-        let rows = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {} FROM estimates WHERE subject_id = ? AND (? IS NULL OR stream_id = ?) \
-             AND (? IS NULL OR t >= ?) AND (? IS NULL OR t <= ?) ORDER BY id",
-            Self::ESTIMATE_COLS
+        pick: impl FnOnce(usize) -> Vec<usize>,
+    ) -> Result<(usize, Vec<EstimateRow>)> {
+        use futures_util::TryStreamExt;
+        const WHERE: &str = "subject_id = ? AND (? IS NULL OR stream_id = ?) \
+             AND (? IS NULL OR t >= ?) AND (? IS NULL OR t <= ?)";
+        let (total, max_id): (i64, Option<i64>) = sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT COUNT(*), MAX(id) FROM estimates WHERE {WHERE}"
         )))
         .bind(subject_id)
         .bind(stream_id)
@@ -1000,8 +1270,38 @@ impl Store {
         .bind(from)
         .bind(to)
         .bind(to)
-        .fetch_all(&self.pool)
+        .fetch_one(&self.pool)
         .await?;
-        Ok(rows.iter().map(Self::estimate_from).collect())
+        let total = total as usize;
+        let Some(max_id) = max_id else {
+            return Ok((0, Vec::new()));
+        };
+        let wanted = pick(total);
+        let mut out = Vec::with_capacity(wanted.len());
+        let mut next = wanted.iter().copied().peekable();
+        let sql = format!(
+            "SELECT {} FROM estimates WHERE {WHERE} AND id <= ? ORDER BY id",
+            Self::ESTIMATE_COLS
+        );
+        let mut rows = sqlx::query(AssertSqlSafe(sql))
+            .bind(subject_id)
+            .bind(stream_id)
+            .bind(stream_id)
+            .bind(from)
+            .bind(from)
+            .bind(to)
+            .bind(to)
+            .bind(max_id)
+            .fetch(&self.pool);
+        let mut i = 0usize;
+        while let Some(&want) = next.peek() {
+            let Some(r) = rows.try_next().await? else { break };
+            if i == want {
+                out.push(Self::estimate_from(&r));
+                next.next();
+            }
+            i += 1;
+        }
+        Ok((total, out))
     }
 }

@@ -16,6 +16,9 @@ pub type Ws =
 
 static COUNTER: AtomicU32 = AtomicU32::new(0);
 
+/// The metrics token every test server is started with.
+pub const METRICS_TOKEN: &str = "pt_test_metrics_token";
+
 /// A fresh directory under the target directory for one test's database.
 pub fn fresh_dir(name: &str) -> PathBuf {
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
@@ -55,9 +58,12 @@ impl TestServer {
             db: db.clone(),
             bind: "127.0.0.1:0".into(),
             static_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),
+            metrics_token: Some(METRICS_TOKEN.into()),
         })
         .await
         .expect("server starts");
+        // The tests keep the token, as an operator who read it would.
+        server.admin_token_shown().await.unwrap();
         let addr = server.addr;
         TestServer {
             admin: server.admin_token.clone().unwrap_or_default(),
