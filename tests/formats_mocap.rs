@@ -323,3 +323,242 @@ fn read_errors_name_the_missing_path() {
     assert!(matches!(e, AsfError::Io { kind: "AMC", .. }));
     assert!(e.to_string().contains("/nonexistent/x.amc"), "{e}");
 }
+
+// --- Hardening: header counts and header arithmetic ----------------------------------------------
+
+/// A two-joint BVH with two frames; `{frames}` is the `Frames:` value.
+fn small_bvh(frames: &str) -> String {
+    format!(
+        "HIERARCHY\nROOT hips\n{{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition \
+         Zrotation Xrotation Yrotation\n JOINT knee\n {{\n  OFFSET 0 -40 0\n  CHANNELS 1 Xrotation\n  \
+         End Site\n  {{\n   OFFSET 0 -40 0\n  }}\n }}\n}}\nMOTION\nFrames: {frames}\n\
+         Frame Time: 0.01\n0 90 0 0 0 0 10\n1 90 0 0 0 0 20\n"
+    )
+}
+
+/// `Frames: 1000000000000` used to reserve memory for a trillion frames before reading one
+/// (`memory allocation of 24000000000000 bytes failed`, an abort); now it is the usual mismatch.
+#[test]
+fn a_bvh_declaring_a_trillion_frames_is_a_count_mismatch_not_an_allocation() {
+    let e = parse_bvh(&small_bvh("1000000000000"), &BvhOptions::default()).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            BvhError::FrameCountMismatch {
+                line: 17,
+                declared: 1_000_000_000_000,
+                found: 2
+            }
+        ),
+        "{e}"
+    );
+    assert!(e.to_string().starts_with("line 17: Frames:"), "{e}");
+    assert!(parse_bvh(&small_bvh("2"), &BvhOptions::default()).is_ok());
+}
+
+/// `Frames: 18446744073709551615` (u64::MAX) used to panic with "capacity overflow".
+#[test]
+fn a_bvh_declaring_u64_max_frames_is_a_count_mismatch_not_a_panic() {
+    let e = parse_bvh(&small_bvh("18446744073709551615"), &BvhOptions::default()).unwrap_err();
+    assert!(
+        matches!(e, BvhError::FrameCountMismatch { line: 17, declared, found: 2 } if declared == usize::MAX),
+        "{e}"
+    );
+    // One more does not fit a count at all.
+    let e = parse_bvh(&small_bvh("18446744073709551616"), &BvhOptions::default()).unwrap_err();
+    assert!(matches!(e, BvhError::BadNumber { line: 17, .. }), "{e}");
+}
+
+/// Without channels, frame lines may be missing, but a huge count has nothing to back it: it
+/// used to build a trillion identity frames one by one.
+#[test]
+fn a_bvh_without_channels_cannot_declare_frames_it_does_not_have() {
+    let text = |frames: &str| {
+        format!(
+            "HIERARCHY\nROOT marker\n{{\n OFFSET 10 20 30\n End Site\n {{\n  OFFSET 0 1 0\n }}\n}}\n\
+             MOTION\nFrames: {frames}\nFrame Time: 0.5\n"
+        )
+    };
+    for huge in ["1000000000000", "18446744073709551615"] {
+        let e = parse_bvh(&text(huge), &BvhOptions::default()).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                BvhError::FrameCountMismatch {
+                    line: 11,
+                    found: 0,
+                    ..
+                }
+            ),
+            "{huge}: {e}"
+        );
+    }
+    assert_eq!(
+        parse_bvh(&text("3"), &BvhOptions::default()).unwrap().len(),
+        3
+    );
+}
+
+/// A huge `CHANNELS` count is checked against the names on the line before anything is sized.
+#[test]
+fn a_bvh_with_a_huge_channel_count_names_the_line() {
+    let text = small_bvh("2").replace(
+        "CHANNELS 1 Xrotation",
+        "CHANNELS 18446744073709551615 Xrotation",
+    );
+    let e = parse_bvh(&text, &BvhOptions::default()).unwrap_err();
+    assert!(matches!(e, BvhError::Syntax { line: 9, .. }), "{e}");
+    let text = small_bvh("2").replace(
+        "CHANNELS 1 Xrotation",
+        "CHANNELS 99999999999999999999 Xrotation",
+    );
+    let e = parse_bvh(&text, &BvhOptions::default()).unwrap_err();
+    assert!(matches!(e, BvhError::BadNumber { line: 9, .. }), "{e}");
+}
+
+/// Joints nested thousands deep used to overflow the stack of the recursive hierarchy parser
+/// (an abort, not an error) on a thread with a 2 MiB stack, as the service's are.
+#[test]
+fn a_bvh_nested_too_deep_is_refused_without_overflowing_the_stack() {
+    let depth = 20_000;
+    let mut text = String::from("HIERARCHY\nROOT j0\n{\nOFFSET 0 0 0\nCHANNELS 1 Xrotation\n");
+    for i in 1..depth {
+        text.push_str(&format!("JOINT j{i}\n{{\nOFFSET 0 1 0\n"));
+    }
+    text.push_str(&"}\n".repeat(depth));
+    text.push_str("MOTION\nFrames: 1\nFrame Time: 0.1\n0\n");
+    let e = std::thread::Builder::new()
+        .stack_size(2 << 20)
+        .spawn(move || parse_bvh(&text, &BvhOptions::default()).map(|_| ()))
+        .unwrap()
+        .join()
+        .expect("no stack overflow")
+        .unwrap_err();
+    assert!(matches!(e, BvhError::TooLarge { .. }), "{e}");
+    assert!(e.to_string().contains("nested more than 256"), "{e}");
+}
+
+/// Joints without channels cost a rotation in every frame but no bytes in the frame lines: a few
+/// kilobytes of them and one-value frames asked for memory thousands of times the file's size.
+#[test]
+fn a_bvh_with_many_more_joints_than_channels_is_refused() {
+    let mut text = String::from("HIERARCHY\nROOT r\n{\nOFFSET 0 0 0\nCHANNELS 1 Xrotation\n");
+    for i in 0..100 {
+        text.push_str(&format!("JOINT j{i}\n{{\nOFFSET 0 1 0\n}}\n"));
+    }
+    text.push_str("}\nMOTION\nFrames: 2\nFrame Time: 0.1\n0\n1\n");
+    let e = parse_bvh(&text, &BvhOptions::default()).unwrap_err();
+    assert!(matches!(e, BvhError::TooLarge { line: 408, .. }), "{e}");
+    assert!(
+        e.to_string().contains("101 joints but only 1 channels"),
+        "{e}"
+    );
+}
+
+const ONE_BONE_ASF: &str = ":version 1.10\n:name t\n:units\n  length 1\n  angle deg\n:root\n  \
+    order TX TY TZ RX RY RZ\n  axis XYZ\n  position 0 0 0\n  orientation 0 0 0\n:bonedata\n  begin\n    \
+    id 1\n    name lfemur\n    direction 0 -1 0\n    length 10\n    axis 0 0 0 XYZ\n    dof rx\n  \
+    end\n:hierarchy\n  begin\n    root lfemur\n  end\n";
+
+/// Frame number 9223372036854775807 (i64::MAX) followed by another frame: computing the
+/// expected next number overflowed (a panic with overflow checks, a wrap without).
+#[test]
+fn an_amc_frame_number_at_i64_max_cannot_be_followed_and_does_not_overflow() {
+    let asf = parse_asf(ONE_BONE_ASF, &AsfOptions::default()).unwrap();
+    let frame = |n: &str| format!("{n}\nroot 0 0 0 0 0 0\nlfemur 5\n");
+    let amc = format!(
+        ":FULLY-SPECIFIED\n:DEGREES\n{}{}",
+        frame("9223372036854775807"),
+        frame("-9223372036854775808")
+    );
+    let e = parse_amc(&amc, &asf, &AsfOptions::default()).unwrap_err();
+    assert!(matches!(e, AsfError::AmcSyntax { line: 6, .. }), "{e}");
+    assert!(e.to_string().contains("9223372036854775807"), "{e}");
+    // Alone it is a valid one-frame motion.
+    let one = format!(":FULLY-SPECIFIED\n{}", frame("9223372036854775807"));
+    assert_eq!(
+        parse_amc(&one, &asf, &AsfOptions::default()).unwrap().len(),
+        1
+    );
+}
+
+/// A huge frame number is just a number: nothing is sized by it.
+#[test]
+fn an_amc_starting_at_a_huge_frame_number_reads_its_frames() {
+    let asf = parse_asf(ONE_BONE_ASF, &AsfOptions::default()).unwrap();
+    let amc =
+        "1000000000000\nroot 0 0 0 0 0 0\nlfemur 5\n1000000000001\nroot 1 0 0 0 0 0\nlfemur 6\n";
+    assert_eq!(
+        parse_amc(amc, &asf, &AsfOptions::default()).unwrap().len(),
+        2
+    );
+    let e = parse_amc(
+        "1000000000000\nroot 0 0 0 0 0 0\nlfemur 5\n3\n",
+        &asf,
+        &AsfOptions::default(),
+    )
+    .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            AsfError::FrameNumber {
+                line: 4,
+                expected: 1_000_000_000_001,
+                got: 3,
+                ..
+            }
+        ),
+        "{e}"
+    );
+}
+
+/// `:units length` scales every length; a tiny unit with a large length overflowed to an
+/// infinite bone (and NaN positions downstream). Now the length's line is named.
+#[test]
+fn asf_lengths_that_overflow_in_metres_name_their_line() {
+    let text = ONE_BONE_ASF
+        .replace("length 1\n", "length 1e-300\n")
+        .replace("length 10\n", "length 1e300\n");
+    let e = parse_asf(&text, &AsfOptions::default()).unwrap_err();
+    assert!(matches!(e, AsfError::AsfNumber { line: 16, .. }), "{e}");
+    assert!(e.to_string().contains("length of bone \"lfemur\""), "{e}");
+    let text = ONE_BONE_ASF
+        .replace("length 1\n", "length 1e-300\n")
+        .replace("position 0 0 0", "position 0 1e300 0");
+    let e = parse_asf(&text, &AsfOptions::default()).unwrap_err();
+    assert!(matches!(e, AsfError::AsfNumber { line: 9, .. }), "{e}");
+}
+
+/// A direction whose squared norm overflows is still normalised (it used to become zero).
+#[test]
+fn an_asf_direction_near_f64_max_is_normalised() {
+    let text = ONE_BONE_ASF.replace("direction 0 -1 0", "direction 0 -1e308 1e308");
+    let asf = parse_asf(&text, &AsfOptions::default()).unwrap();
+    let d = asf.bones()[0].direction;
+    let h = std::f64::consts::FRAC_1_SQRT_2;
+    assert!((d - Vector3::new(0.0, -h, h)).norm() < 1e-15, "{d}");
+}
+
+/// A skeleton of many dof-less bones would make every frame-number line of an AMC ask for a
+/// rotation per bone.
+#[test]
+fn an_amc_against_a_skeleton_of_many_dofless_bones_is_refused() {
+    let mut text = String::from(":units\n  length 1\n:root\n  order\n  axis XYZ\n:bonedata\n");
+    for i in 0..100 {
+        text.push_str(&format!(
+            "  begin\n    name b{i}\n    direction 0 1 0\n    length 1\n  end\n"
+        ));
+    }
+    text.push_str(":hierarchy\n  begin\n    root");
+    for i in 0..100 {
+        text.push_str(&format!(" b{i}"));
+    }
+    text.push_str("\n  end\n");
+    let asf = parse_asf(&text, &AsfOptions::default()).unwrap();
+    let e = parse_amc("1\n2\n3\n", &asf, &AsfOptions::default()).unwrap_err();
+    assert!(matches!(e, AsfError::TooLarge { line: 1, .. }), "{e}");
+    assert!(
+        e.to_string().contains("101 joints but only 0 values"),
+        "{e}"
+    );
+}

@@ -38,7 +38,7 @@ fn full_session() -> CaptureSession {
                     Orientation::Quat([c, 0.0, -s, 0.0]),
                 ],
                 heading: Some(a),
-                acceleration: Some([123456.789e10, 1e-300, -0.0]),
+                acceleration: Some([9876.543210987654, 1e-300, -0.0]),
             }
         })
         .collect();
@@ -79,7 +79,7 @@ fn euler_session() -> CaptureSession {
                 position: None,
                 orientations: vec![
                     Orientation::Euler([0.1 * i as f64, -1.2345678901234567, 3.0]),
-                    Orientation::Euler([-0.0, 1e-300, 123456.789e10]),
+                    Orientation::Euler([-0.0, 1e-300, 123456.789]),
                 ],
                 heading: None,
                 acceleration: None,
@@ -88,17 +88,19 @@ fn euler_session() -> CaptureSession {
     }
 }
 
-/// Values on the edges of formatting: shortest forms, subnormals, huge and tiny magnitudes,
-/// negative zero, and 17-digit decimals.
+/// Values on the edges of formatting: shortest forms, subnormals, tiny magnitudes, the largest
+/// a session accepts, negative zero, and 17-digit decimals. (Magnitudes beyond the session's
+/// bounds, such as `1e21` and `f64::MAX`, cannot be in a valid session; the CSV number writer's
+/// unit test covers them.)
 const AWKWARD: [f64; 12] = [
     0.1,
     1e-300,
     -0.0,
-    123456.789e10,
+    123456.789,
     5e-324,
-    f64::MAX,
+    999999.9999999999,
     -f64::MIN_POSITIVE,
-    1e21,
+    1e-6,
     1e-7,
     f64::from_bits(1e-7_f64.to_bits() - 1),
     0.9008966719419211,
@@ -212,9 +214,9 @@ fn csv_round_trips_awkward_numbers_bit_for_bit() {
         "0.1",
         "1e-300",
         "-0",
-        "1234567890000000",
+        "123456.789",
         "5e-324",
-        "1e21",
+        "0.000001",
         "1e-7",
     ] {
         assert!(
@@ -280,7 +282,7 @@ fn json_is_one_field_per_line_and_one_frame_per_line() {
     );
     assert!(text.contains(
         "\n    {\"t\":-0.5,\"orientations\":[{\"euler\":[0.0,-1.2345678901234567,3.0]},\
-         {\"euler\":[-0.0,1e-300,1234567890000000.0]}]},\n"
+         {\"euler\":[-0.0,1e-300,123456.789]}]},\n"
     ));
     assert!(text.ends_with("\n  ]\n}\n"));
 }
@@ -819,4 +821,113 @@ fn json_validation_errors_keep_the_session_error() {
         Err(FormatError::Invalid(_))
     ));
     assert!(!temp_path("never.json").exists());
+}
+
+// --- Hardening: numbers out of range ------------------------------------------------------------
+
+/// The error of a text that parses but fails validation: the session error's field path and
+/// frame index.
+fn invalid(e: FormatError) -> (String, Option<usize>, String) {
+    match e {
+        FormatError::Invalid(s) => (s.field(), s.frame_index(), s.to_string()),
+        e => panic!("expected a validation error, got {e}"),
+    }
+}
+
+/// `frames[0].position[0] = 1e308` was accepted, and `distance_travelled()` then overflowed to
+/// infinity (stored as null) and training produced a model with non-finite numbers.
+#[test]
+fn json_with_a_1e308_position_is_refused_naming_the_field_and_frame() {
+    let mut s = full_session();
+    s.frames[0].position = Some([1e308, 0.0, 1.0]);
+    assert!(
+        s.distance_travelled().is_infinite(),
+        "what used to be stored"
+    );
+    let (field, frame, message) = invalid(session_from_json(&session_to_json(&s)).unwrap_err());
+    assert_eq!(field, "frames[0].position[0]");
+    assert_eq!(frame, Some(0));
+    assert!(message.contains("at most 1e6 m"), "{message}");
+    // The bound itself is accepted.
+    s.frames[0].position = Some([1e6, -1e6, 1.0]);
+    assert_json_round_trip(&s);
+}
+
+#[test]
+fn csv_with_a_1e308_position_is_refused_naming_the_field_and_frame() {
+    let text = replace_line(
+        &longer_example(),
+        frame_line(5),
+        "0.05,1e308,0,1,1,0,0,0,0,0,0,0,0,0,0",
+    );
+    let (field, frame, _) = invalid(session_from_csv(&text).unwrap_err());
+    assert_eq!((field.as_str(), frame), ("frames[5].position[0]", Some(5)));
+    let text = replace_line(
+        &longer_example(),
+        frame_line(5),
+        "0.05,0,0,-1e7,1,0,0,0,0,0,0,0,0,0,0",
+    );
+    let (field, _, _) = invalid(session_from_csv(&text).unwrap_err());
+    assert_eq!(field, "frames[5].position[2]");
+}
+
+/// Every bounded field, out of range, named with its path.
+#[test]
+fn out_of_range_times_angles_accelerations_and_lengths_are_refused_by_name() {
+    type Edit = fn(&mut CaptureSession);
+    let cases: [(Edit, &str); 9] = [
+        (|s| s.frames[2].t = 1e300, "frames[2].t"),
+        (|s| s.frames[0].t = -2e12, "frames[0].t"),
+        (|s| s.frames[3].t = s.frames[2].t + 1e-12, "frames[3].t"),
+        (|s| s.frames[1].heading = Some(1e300), "frames[1].heading"),
+        (
+            |s| s.frames[4].acceleration = Some([0.0, 0.0, -1e308]),
+            "frames[4].acceleration[2]",
+        ),
+        (
+            |s| s.frames[4].acceleration = Some([2e4, 0.0, 0.0]),
+            "frames[4].acceleration[0]",
+        ),
+        (
+            |s| s.frames[2].orientations[1] = Orientation::Euler([0.0, 1e308, 0.0]),
+            "frames[2].orientations[1][1]",
+        ),
+        (
+            |s| s.segment_lengths.as_mut().unwrap().thigh = 1e308,
+            "segment_lengths.thigh",
+        ),
+        (|s| s.initial_heading = Some(-1e300), "initial_heading"),
+    ];
+    for (edit, field) in cases {
+        let mut s = full_session();
+        edit(&mut s);
+        let e = s.validate().unwrap_err();
+        assert_eq!(e.field(), field, "{e}");
+        let (json_field, frame, _) = invalid(session_from_json(&session_to_json(&s)).unwrap_err());
+        assert_eq!(json_field, field);
+        assert_eq!(frame, e.frame_index());
+    }
+}
+
+/// JSON has no counts to trust, but its numbers can be out of every range: a `format_version`
+/// beyond u32 and a number beyond f64 are errors at their path and line, not wraps or panics.
+#[test]
+fn json_numbers_beyond_their_types_name_their_path() {
+    let text = session_to_json(&euler_session());
+    let e = session_from_json(&text.replace(
+        "\"format_version\": 1",
+        "\"format_version\": 18446744073709551615",
+    ))
+    .unwrap_err();
+    match e {
+        FormatError::Json { field, line, .. } => {
+            assert_eq!((field.as_str(), line), ("format_version", 2))
+        }
+        e => panic!("{e}"),
+    }
+    let mut s = euler_session();
+    s.frames[1].t = 12345.0;
+    let e = session_from_json(&session_to_json(&s).replace("12345.0", "1e400")).unwrap_err();
+    assert_eq!(e.frame_index(), Some(1));
+    assert!(e.to_string().contains("frames[1].t"), "{e}");
 }

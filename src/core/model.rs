@@ -190,6 +190,12 @@ pub enum FitError {
     Pca(#[from] PcaError),
     #[error("k-means failed: {0}")]
     KMeans(#[from] KMeansError),
+    /// The fit produced a NaN or infinite number (training data whose arithmetic overflows);
+    /// no model is returned.
+    #[error(
+        "training produced a non-finite number at {field} ({value}); the training data is out of range"
+    )]
+    NonFinite { field: String, value: f64 },
 }
 
 /// One cluster of the manifold and its translation map.
@@ -270,6 +276,21 @@ pub enum ModelError {
     Version(u32),
     #[error("inconsistent model: {0}")]
     Inconsistent(String),
+    /// A NaN or infinite number; `field` is its path, such as `clusters[3].weights[2]`.
+    #[error("model: {field} must be a finite number, got {value}")]
+    NonFinite { field: String, value: f64 },
+}
+
+/// The first non-finite number among `values`, as `(name[k], value)`.
+fn first_non_finite_in<'a>(
+    name: &str,
+    values: impl IntoIterator<Item = &'a f64>,
+) -> Option<(String, f64)> {
+    values
+        .into_iter()
+        .enumerate()
+        .find(|(_, v)| !v.is_finite())
+        .map(|(k, v)| (format!("{name}[{k}]"), *v))
 }
 
 impl TranslationModel {
@@ -278,7 +299,72 @@ impl TranslationModel {
         self.pca.dim_out + usize::from(self.params.intercept)
     }
 
-    /// Checks the internal consistency of the model (dimensions, finite numbers, version).
+    /// The path and value of the first NaN or infinite number anywhere in the model (parameters,
+    /// feature spec, PCA, clusters, summary), such as `("clusters[3].weights[2]", NaN)`.
+    pub fn first_non_finite(&self) -> Option<(String, f64)> {
+        let scalar = |name: &str, v: f64| (!v.is_finite()).then(|| (name.to_string(), v));
+        let p = &self.params;
+        if let Some(bad) = scalar("params.ridge", p.ridge)
+            .or_else(|| scalar("params.max_gap_s", p.max_gap_s))
+            .or_else(|| match p.clusters {
+                ClusterCount::Fraction(f) => scalar("params.clusters.fraction", f),
+                ClusterCount::Fixed(_) => None,
+            })
+        {
+            return Some(bad);
+        }
+        if let Some(l) = &self.features.segment_lengths {
+            for (name, v) in [
+                ("hip_width", l.hip_width),
+                ("thigh", l.thigh),
+                ("shank", l.shank),
+                ("foot", l.foot),
+            ] {
+                if let Some(bad) = scalar(&format!("features.segment_lengths.{name}"), v) {
+                    return Some(bad);
+                }
+            }
+        }
+        let pca = &self.pca;
+        if let Some(bad) = first_non_finite_in("pca.mean", &pca.mean)
+            .or_else(|| first_non_finite_in("pca.basis", &pca.basis))
+            .or_else(|| first_non_finite_in("pca.eigenvalues", &pca.eigenvalues))
+            .or_else(|| {
+                first_non_finite_in(
+                    "pca.explained_variance_ratio",
+                    &pca.explained_variance_ratio,
+                )
+            })
+        {
+            return Some(bad);
+        }
+        for (i, c) in self.clusters.iter().enumerate() {
+            if let Some(bad) = first_non_finite_in(&format!("clusters[{i}].centre"), &c.centre)
+                .or_else(|| first_non_finite_in(&format!("clusters[{i}].weights"), &c.weights))
+                .or_else(|| {
+                    first_non_finite_in(&format!("clusters[{i}].residual_rms"), &c.residual_rms)
+                })
+            {
+                return Some(bad);
+            }
+        }
+        let m = &self.summary;
+        scalar("summary.explained_variance", m.explained_variance)
+            .or_else(|| scalar("summary.kmeans_inertia", m.kmeans_inertia))
+            .or_else(|| {
+                first_non_finite_in("summary.training_rmse_m_per_s", &m.training_rmse_m_per_s)
+            })
+            .or_else(|| {
+                scalar(
+                    "summary.training_mean_step_error_m",
+                    m.training_mean_step_error_m,
+                )
+            })
+    }
+
+    /// Checks the internal consistency of the model: version, dimensions, and every number
+    /// finite ([`ModelError::NonFinite`] names the first that is not, see
+    /// [`TranslationModel::first_non_finite`]).
     pub fn validate(&self) -> Result<(), ModelError> {
         if self.format_version != MODEL_FORMAT_VERSION {
             return Err(ModelError::Version(self.format_version));
@@ -305,18 +391,9 @@ impl TranslationModel {
             if c.centre.len() != d || c.weights.len() != 3 * p {
                 return bad(format!("cluster {i} has the wrong shape"));
             }
-            if c.centre.iter().chain(&c.weights).any(|v| !v.is_finite()) {
-                return bad(format!("cluster {i} has a non-finite value"));
-            }
         }
-        if self
-            .pca
-            .basis
-            .iter()
-            .chain(&self.pca.mean)
-            .any(|v| !v.is_finite())
-        {
-            return bad("PCA has a non-finite value".into());
+        if let Some((field, value)) = self.first_non_finite() {
+            return Err(ModelError::NonFinite { field, value });
         }
         Ok(())
     }
@@ -571,6 +648,11 @@ pub fn train_with_progress(
         clusters,
         summary,
     };
+    // Validated sessions keep every number in range, so this is a backstop: never hand out (or
+    // store) a model that the tracker would turn into NaN positions.
+    if let Some((field, value)) = model.first_non_finite() {
+        return Err(FitError::NonFinite { field, value });
+    }
     progress(Stage::Summary, 1.0);
     Ok(model)
 }
@@ -578,6 +660,7 @@ pub fn train_with_progress(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::session::Orientation;
     use crate::core::session::tests::tiny_session;
 
     #[test]
@@ -658,5 +741,86 @@ mod tests {
             .find(|(st, _)| *st == Stage::Clustering)
             .unwrap();
         assert!((last_clustering.1 - 0.8).abs() < 1e-12);
+    }
+
+    /// A position of 1e308 passed validation (it is finite), and training then divided its
+    /// difference by dt into infinities and NaNs and returned a model full of them. Now the
+    /// session is refused, naming the field.
+    #[test]
+    fn training_on_data_that_would_overflow_is_refused_naming_the_field() {
+        let mut s = tiny_session(60);
+        s.frames[7].position = Some([1e308, 0.0, 1.0]);
+        let e = train(
+            &[&s],
+            &TrainParams::default().clusters(ClusterCount::Fixed(3)),
+        )
+        .unwrap_err();
+        match &e {
+            FitError::Session { index: 0, source } => {
+                assert_eq!(source.field(), "frames[7].position[0]", "{e}");
+                assert_eq!(source.frame_index(), Some(7));
+            }
+            e => panic!("{e}"),
+        }
+        let mut s = tiny_session(60);
+        s.frames[20].orientations[1] = Orientation::Euler([0.0, 1e308, 0.0]);
+        let e = train(&[&s], &TrainParams::default()).unwrap_err();
+        assert!(
+            matches!(&e, FitError::Session { source, .. } if source.field() == "frames[20].orientations[1][1]"),
+            "{e}"
+        );
+    }
+
+    /// `validate` (run on every stored model that is loaded) refuses a NaN or an infinity
+    /// anywhere in the model, naming where it is; it used to look at the clusters' centres and
+    /// weights and the PCA basis and mean only.
+    #[test]
+    fn a_model_with_a_non_finite_number_is_refused_naming_where() {
+        let s = tiny_session(60);
+        let model = train(
+            &[&s],
+            &TrainParams::default().clusters(ClusterCount::Fixed(3)),
+        )
+        .unwrap();
+        assert_eq!(model.validate(), Ok(()));
+        assert_eq!(model.first_non_finite(), None);
+        type Edit = fn(&mut TranslationModel);
+        let cases: [(Edit, &str); 7] = [
+            (
+                |m| m.clusters[0].weights[2] = f64::NAN,
+                "clusters[0].weights[2]",
+            ),
+            (
+                |m| m.clusters[0].centre[0] = f64::INFINITY,
+                "clusters[0].centre[0]",
+            ),
+            (
+                |m| m.clusters[0].residual_rms[1] = f64::NAN,
+                "clusters[0].residual_rms[1]",
+            ),
+            (
+                |m| m.pca.eigenvalues[0] = f64::INFINITY,
+                "pca.eigenvalues[0]",
+            ),
+            (
+                |m| m.pca.explained_variance_ratio[0] = f64::NAN,
+                "pca.explained_variance_ratio[0]",
+            ),
+            (
+                |m| m.summary.kmeans_inertia = f64::NAN,
+                "summary.kmeans_inertia",
+            ),
+            (|m| m.params.ridge = f64::NAN, "params.ridge"),
+        ];
+        for (edit, field) in cases {
+            let mut m = model.clone();
+            edit(&mut m);
+            match m.validate() {
+                Err(ModelError::NonFinite { field: f, .. }) => assert_eq!(f, field),
+                other => panic!("{field}: {other:?}"),
+            }
+            let e = m.validate().unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("finite"), "{e}");
+        }
     }
 }

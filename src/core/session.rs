@@ -15,6 +15,31 @@ pub const SESSION_FORMAT_VERSION: u32 = 1;
 /// A quaternion whose norm is further than this from 1 is rejected, not silently normalised.
 pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-3;
 
+/// Largest magnitude of a frame time, seconds (about 31,700 years). Times are relative to the
+/// recording (or Unix seconds); the bound keeps every difference and sum of times finite.
+pub const MAX_ABS_TIME_S: f64 = 1e12;
+
+/// Shortest interval between two frames, seconds (a 1 GHz sample rate; IMUs run at a few kHz at
+/// most). Velocities and posture differences are divided by intervals: with this bound and the
+/// others they stay below about 2e15 and their squares (PCA) finite, whereas times one unit in
+/// the last place apart would overflow them.
+pub const MIN_INTERVAL_S: f64 = 1e-9;
+
+/// Largest magnitude of a position coordinate, metres (1000 km from the origin).
+pub const MAX_ABS_POSITION_M: f64 = 1e6;
+
+/// Largest magnitude of an acceleration component, m/s^2 (about 1000 g; body-worn IMUs saturate
+/// at 16 to 200 g).
+pub const MAX_ABS_ACCELERATION: f64 = 1e4;
+
+/// Largest magnitude of an angle (heading, Euler angle, initial heading), radians: unwrapped
+/// headings of long recordings are allowed (160,000 turns), while differences stay finite.
+pub const MAX_ABS_ANGLE_RAD: f64 = 1e6;
+
+/// Longest segment length, metres (no body segment is near it; it keeps the kinematic encoding's
+/// sums finite).
+pub const MAX_SEGMENT_LENGTH_M: f64 = 100.0;
+
 /// The fewest frames a session must have to be trained on: with fewer there are too few posture
 /// differences for PCA of a 21-dimensional posture vector to mean anything.
 pub const MIN_TRAINING_FRAMES: usize = 10;
@@ -117,7 +142,8 @@ pub struct SegmentLengths {
 }
 
 impl SegmentLengths {
-    /// Checks that every length is finite and positive; names the first bad field.
+    /// Checks that every length is finite, positive and at most [`MAX_SEGMENT_LENGTH_M`]; names
+    /// the first bad field.
     pub fn validate(&self) -> Result<(), SessionError> {
         for (name, v) in [
             ("hip_width", self.hip_width),
@@ -125,10 +151,12 @@ impl SegmentLengths {
             ("shank", self.shank),
             ("foot", self.foot),
         ] {
-            if !v.is_finite() || v <= 0.0 {
+            if !v.is_finite() || v <= 0.0 || v > MAX_SEGMENT_LENGTH_M {
                 return Err(SessionError::Field {
                     field: format!("segment_lengths.{name}"),
-                    message: format!("must be a positive length in metres, got {v}"),
+                    message: format!(
+                        "must be a positive length in metres, at most {MAX_SEGMENT_LENGTH_M}, got {v}"
+                    ),
                 });
             }
         }
@@ -247,6 +275,32 @@ fn check_finite(index: usize, field: &str, values: &[f64]) -> Result<(), Session
     Ok(())
 }
 
+/// [`check_finite`], and every magnitude at most `bound` (in `unit`).
+fn check_bounded(
+    index: usize,
+    field: &str,
+    values: &[f64],
+    bound: f64,
+    unit: &str,
+) -> Result<(), SessionError> {
+    check_finite(index, field, values)?;
+    for (k, v) in values.iter().enumerate() {
+        if v.abs() > bound {
+            let f = if values.len() > 1 {
+                format!("{field}[{k}]")
+            } else {
+                field.to_string()
+            };
+            return Err(SessionError::frame(
+                index,
+                f,
+                format!("magnitude must be at most {bound:e} {unit}, got {v}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl CaptureSession {
     /// Index of the heading device, if the name is one of the devices.
     pub fn heading_device_index(&self) -> Option<usize> {
@@ -304,6 +358,12 @@ impl CaptureSession {
     /// frames, times finite and strictly increasing, one orientation per device, every number
     /// finite, quaternions within [`QUATERNION_NORM_TOLERANCE`] of unit length, and headings and
     /// positions either on every frame or on none.
+    ///
+    /// Numbers must also be physically sane, so that no arithmetic on them overflows: times at
+    /// most [`MAX_ABS_TIME_S`] in magnitude and at least [`MIN_INTERVAL_S`] apart, positions at
+    /// most [`MAX_ABS_POSITION_M`], accelerations [`MAX_ABS_ACCELERATION`], headings, Euler
+    /// angles and the initial heading [`MAX_ABS_ANGLE_RAD`], segment lengths
+    /// [`MAX_SEGMENT_LENGTH_M`]; and the duration and distance travelled must come out finite.
     pub fn validate(&self) -> Result<(), SessionError> {
         if self.format_version != SESSION_FORMAT_VERSION {
             return Err(SessionError::Field {
@@ -344,11 +404,13 @@ impl CaptureSession {
             s.validate()?;
         }
         if let Some(h) = self.initial_heading
-            && !h.is_finite()
+            && !(h.is_finite() && h.abs() <= MAX_ABS_ANGLE_RAD)
         {
             return Err(SessionError::Field {
                 field: "initial_heading".into(),
-                message: format!("must be a finite number, got {h}"),
+                message: format!(
+                    "must be a finite number of radians, magnitude at most {MAX_ABS_ANGLE_RAD:e}, got {h}"
+                ),
             });
         }
         if self.frames.len() < 2 {
@@ -362,13 +424,24 @@ impl CaptureSession {
         let n_dev = self.devices.len();
         let first = &self.frames[0];
         for (index, f) in self.frames.iter().enumerate() {
-            check_finite(index, "t", &[f.t])?;
+            check_bounded(index, "t", &[f.t], MAX_ABS_TIME_S, "s")?;
             if index > 0 && f.t <= self.frames[index - 1].t {
                 return Err(SessionError::frame(
                     index,
                     "t",
                     format!(
                         "times must increase: {} follows {}",
+                        f.t,
+                        self.frames[index - 1].t
+                    ),
+                ));
+            }
+            if index > 0 && f.t - self.frames[index - 1].t < MIN_INTERVAL_S {
+                return Err(SessionError::frame(
+                    index,
+                    "t",
+                    format!(
+                        "frames must be at least {MIN_INTERVAL_S:e} s apart: {} follows {}",
                         f.t,
                         self.frames[index - 1].t
                     ),
@@ -401,17 +474,19 @@ impl CaptureSession {
                             ));
                         }
                     }
-                    Orientation::Euler(e) => check_finite(index, &field, e)?,
+                    Orientation::Euler(e) => {
+                        check_bounded(index, &field, e, MAX_ABS_ANGLE_RAD, "rad")?
+                    }
                 }
             }
             if let Some(p) = &f.position {
-                check_finite(index, "position", p)?;
+                check_bounded(index, "position", p, MAX_ABS_POSITION_M, "m")?;
             }
             if let Some(h) = f.heading {
-                check_finite(index, "heading", &[h])?;
+                check_bounded(index, "heading", &[h], MAX_ABS_ANGLE_RAD, "rad")?;
             }
             if let Some(a) = &f.acceleration {
-                check_finite(index, "acceleration", a)?;
+                check_bounded(index, "acceleration", a, MAX_ABS_ACCELERATION, "m/s^2")?;
             }
             for (field, here, there) in [
                 ("position", f.position.is_some(), first.position.is_some()),
@@ -433,6 +508,18 @@ impl CaptureSession {
                         },
                     ));
                 }
+            }
+        }
+        // Finite by the bounds above; checked so that no stored summary can be null.
+        for (what, v) in [
+            ("duration", self.duration()),
+            ("distance travelled", self.distance_travelled()),
+        ] {
+            if !v.is_finite() {
+                return Err(SessionError::Field {
+                    field: "frames".into(),
+                    message: format!("the {what} is not finite ({v})"),
+                });
             }
         }
         Ok(())

@@ -41,6 +41,12 @@
 //!   `length`; `axis` defaults to `0 0 0 XYZ`; `limits` (on one or several lines) is ignored. Every
 //!   bone must be reachable from `root` in `:hierarchy`. Keywords are case-insensitive; LF or CRLF.
 //!
+//! - **Limits.** Nothing in either file sizes an allocation before its data is read; frame
+//!   numbers are checked without overflow (`9223372036854775807` cannot be followed); lengths
+//!   and `:root position` must stay finite in metres; and reading frames needs a skeleton with at
+//!   most [`MAX_JOINTS_WITHOUT_VALUES`] joints more than values per frame
+//!   ([`AsfError::TooLarge`]), so a motion's memory stays proportional to the AMC text.
+//!
 //! Every error names the 1-based line and, for AMC frames, the 0-based frame index (with the frame
 //! number as written) and the bone.
 
@@ -307,6 +313,14 @@ pub enum AsfError {
         expected: usize,
         got: usize,
     },
+    /// A skeleton or motion beyond the reader's limits (see the module doc).
+    #[error("{kind} line {line}: too large: {detail}")]
+    TooLarge {
+        /// `"ASF"` or `"AMC"`.
+        kind: &'static str,
+        line: usize,
+        detail: String,
+    },
     /// A value that is not a number, or NaN/infinite.
     #[error(
         "AMC line {line}: frame index {frame} (frame {number}): bone {bone:?}: value {index}: \
@@ -439,6 +453,8 @@ fn parse_dofs(line: usize, what: &str, tokens: &[&str]) -> Result<Vec<Dof>, AsfE
 struct RawBone {
     line: usize,
     name_line: usize,
+    /// Line of `length`.
+    length_line: usize,
     id: Option<i64>,
     name: Option<String>,
     direction: Option<Vector3<f64>>,
@@ -468,6 +484,7 @@ pub fn parse_asf(text: &str, opts: &AsfOptions) -> Result<AsfSkeleton, AsfError>
     let mut root_order: Vec<Dof> = Vec::new();
     let mut root_axis_order = [Axis::X, Axis::Y, Axis::Z];
     let mut root_position = [0.0; 3];
+    let mut root_position_line = 1;
     let mut root_orientation = [0.0; 3];
     let mut raw: Vec<RawBone> = Vec::new();
     let mut current: Option<RawBone> = None;
@@ -571,7 +588,10 @@ pub fn parse_asf(text: &str, opts: &AsfOptions) -> Result<AsfSkeleton, AsfError>
                     let t = args.first().copied().unwrap_or("");
                     root_axis_order = rotation_order(line, t)?;
                 }
-                "position" => root_position = asf_numbers::<3>(line, ":root position", args)?,
+                "position" => {
+                    root_position = asf_numbers::<3>(line, ":root position", args)?;
+                    root_position_line = line;
+                }
                 "orientation" => {
                     root_orientation = asf_numbers::<3>(line, ":root orientation", args)?
                 }
@@ -583,6 +603,7 @@ pub fn parse_asf(text: &str, opts: &AsfOptions) -> Result<AsfSkeleton, AsfError>
                         current = Some(RawBone {
                             line,
                             name_line: line,
+                            length_line: line,
                             id: None,
                             name: None,
                             direction: None,
@@ -634,6 +655,7 @@ pub fn parse_asf(text: &str, opts: &AsfOptions) -> Result<AsfSkeleton, AsfError>
                             });
                         }
                         b.length = Some(v);
+                        b.length_line = line;
                     }
                     "axis" => {
                         let angles = asf_numbers::<3>(line, "axis", args)?;
@@ -689,6 +711,23 @@ pub fn parse_asf(text: &str, opts: &AsfOptions) -> Result<AsfSkeleton, AsfError>
 
     let scale = opts.base_unit_m / length_unit;
     let angle = |v: [f64; 3]| v.map(|a| angle_unit.to_radians(a));
+    // A file length in metres; `:units length` may be tiny, so the product can overflow.
+    let scaled = |line: usize, what: &str, v: f64| -> Result<f64, AsfError> {
+        let m = v * scale;
+        if m.is_finite() {
+            Ok(m)
+        } else {
+            Err(AsfError::AsfNumber {
+                line,
+                what: what.into(),
+                expected: "a length that is finite in metres (after :units length)",
+                token: v.to_string(),
+            })
+        }
+    };
+    for v in root_position {
+        scaled(root_position_line, ":root position", v)?;
+    }
 
     // Bones in file order, validated.
     let mut file_bones: Vec<AsfBone> = Vec::with_capacity(raw.len());
@@ -728,11 +767,20 @@ pub fn parse_asf(text: &str, opts: &AsfOptions) -> Result<AsfSkeleton, AsfError>
         }
         first_line.insert(bname.clone(), r.name_line);
         let n = direction.norm();
+        let direction = if n.is_finite() {
+            if n > 0.0 { direction / n } else { direction }
+        } else {
+            // The squares overflowed (components near f64::MAX): normalise a scaled copy.
+            let m = direction.amax();
+            let d = direction / m;
+            d / d.norm()
+        };
+        let length = scaled(r.length_line, &format!("length of bone {bname:?}"), length)?;
         file_bones.push(AsfBone {
             id: r.id,
             name: bname,
-            direction: if n > 0.0 { direction / n } else { direction },
-            length: length * scale,
+            direction,
+            length,
             axis: axis_rotation(r.axis.1, angle(r.axis.0)),
             dof: r.dof,
             parent: None,
@@ -894,6 +942,29 @@ fn dof_rotation(dofs: &[Dof], values: &[f64]) -> UnitQuaternion<f64> {
         })
 }
 
+/// How many joints more than values per frame a skeleton may have for reading AMC frames. Every
+/// frame stores a rotation for every joint, but bones without dofs cost no bytes in the AMC, so
+/// without a bound a skeleton of thousands of dof-less bones would make each two-byte frame-number
+/// line ask for tens of kilobytes. Real skeletons have one to three dofs per bone (CMU: 62 values
+/// for 31 joints).
+pub const MAX_JOINTS_WITHOUT_VALUES: usize = 64;
+
+fn check_joints_without_values(asf: &AsfSkeleton, line: usize) -> Result<(), AsfError> {
+    let values: usize = asf.root.order.len() + asf.bones.iter().map(|b| b.dof.len()).sum::<usize>();
+    let joints = asf.bones.len() + 1;
+    if joints > values.saturating_add(MAX_JOINTS_WITHOUT_VALUES) {
+        return Err(AsfError::TooLarge {
+            kind: "AMC",
+            line,
+            detail: format!(
+                "the skeleton has {joints} joints but only {values} values per frame; at most \
+                 {MAX_JOINTS_WITHOUT_VALUES} joints more than values are accepted"
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// Parses AMC text against `asf` into a [`Motion`] with `opts.frame_time` (see the module doc for
 /// the conversion). Fails on the first problem, naming its line, frame and bone.
 pub fn parse_amc(text: &str, asf: &AsfSkeleton, opts: &AsfOptions) -> Result<Motion, AsfError> {
@@ -975,10 +1046,19 @@ pub fn parse_amc(text: &str, asf: &AsfSkeleton, opts: &AsfOptions) -> Result<Mot
             && let Ok(number) = key.parse::<i64>()
         {
             // A new frame.
+            if header {
+                check_joints_without_values(asf, line)?;
+            }
             header = false;
             let index = rotations.len() + usize::from(frame.is_some());
             if let Some(f) = frame.take() {
-                let expected = f.number + 1;
+                let Some(expected) = f.number.checked_add(1) else {
+                    return Err(AsfError::AmcSyntax {
+                        line,
+                        expected: format!("no frame after frame number {}", f.number),
+                        found: format!("frame {number}"),
+                    });
+                };
                 finish(f, index - 1, &mut root_positions, &mut rotations)?;
                 if number != expected {
                     return Err(AsfError::FrameNumber {

@@ -32,6 +32,12 @@
 //!   non-blank motion line is an error.
 //! - **Joint order** is the order of declaration (depth first), so parents precede children and
 //!   joint 0 is the root.
+//! - **Limits.** No count in the file sizes an allocation before the data is there: `Frames:`
+//!   reserves at most one frame per remaining line, and a count that disagrees with the lines is
+//!   [`BvhError::FrameCountMismatch`] (for a file without channels, at most
+//!   [`MAX_UNBACKED_JOINT_FRAMES`] joint-frames may lack their empty line). Joints nest at most
+//!   [`MAX_DEPTH`] deep, and a hierarchy has at most [`MAX_JOINTS_WITHOUT_VALUES`] joints more
+//!   than channels ([`BvhError::TooLarge`]), so memory stays proportional to the file.
 //!
 //! Every error names the 1-based line, and errors in motion data also the 0-based frame index
 //! (the first line after `Frame Time:` is frame 0) and what was expected.
@@ -160,6 +166,11 @@ pub enum BvhError {
         declared: usize,
         found: usize,
     },
+    /// A hierarchy or motion beyond the reader's limits (see the module doc): nesting deeper
+    /// than [`MAX_DEPTH`], or more than [`MAX_JOINTS_WITHOUT_VALUES`] joints beyond the number of
+    /// channels.
+    #[error("line {line}: too large: {detail}")]
+    TooLarge { line: usize, detail: String },
     /// Position channels of a non-root joint that change over time (see the module doc).
     #[error(
         "line {line}: frame {frame}: joint {joint:?} moves its {channel} channel away from the \
@@ -321,7 +332,27 @@ struct HierarchyParser<'c, 'a> {
     cur: &'c mut Cursor<'a>,
     joints: Vec<JointSpec>,
     names: HashMap<String, usize>,
+    /// Nesting depth of the joint being parsed (the root is 1).
+    depth: usize,
 }
+
+/// Deepest joint nesting accepted. The hierarchy is parsed recursively, so an unbounded depth
+/// would let a few kilobytes of `JOINT {` overflow the stack (the service parses on threads with
+/// 2 MiB stacks); real skeletons are at most a few dozen joints deep.
+pub const MAX_DEPTH: usize = 256;
+
+/// How many joints more than channels a hierarchy may have. Every frame stores a rotation for
+/// every joint, but a joint without channels costs no bytes in the frame lines, so without a
+/// bound a few kilobytes of channel-less joints and one-value frames would ask for memory
+/// thousands of times the size of the file. Real files have about three channels per joint (a
+/// few channel-less leaf joints at most); with this bound a motion holds at most about 1 KB per
+/// byte of motion data.
+pub const MAX_JOINTS_WITHOUT_VALUES: usize = 64;
+
+/// How many frames a file without any channel may declare beyond the (empty) frame lines it
+/// has, counted in joint-frames (frames times joints): such frames have no data to back them.
+/// 2^20 joint-frames are 32 MiB of rotations.
+pub const MAX_UNBACKED_JOINT_FRAMES: usize = 1 << 20;
 
 /// Parses `HIERARCHY ... MOTION`, leaving the cursor at the line after `MOTION`.
 fn parse_hierarchy(cur: &mut Cursor<'_>) -> Result<Vec<JointSpec>, BvhError> {
@@ -361,6 +392,7 @@ fn parse_hierarchy(cur: &mut Cursor<'_>) -> Result<Vec<JointSpec>, BvhError> {
         cur,
         joints: Vec::new(),
         names: HashMap::new(),
+        depth: 0,
     };
     p.joint(None)?;
     let HierarchyParser { cur, joints, .. } = p;
@@ -473,7 +505,15 @@ impl HierarchyParser<'_, '_> {
                 have_channels = true;
                 self.joints[index].channels = self.channels(line, &name)?;
             } else if kw(t, "JOINT") {
+                if self.depth >= MAX_DEPTH {
+                    return Err(BvhError::TooLarge {
+                        line,
+                        detail: format!("joints nested more than {MAX_DEPTH} deep"),
+                    });
+                }
+                self.depth += 1;
                 self.joint(Some(index))?;
+                self.depth -= 1;
             } else if kw(t, "End") {
                 self.end_site(line, index)?;
             } else if kw(t, "MOTION") || kw(t, "ROOT") {
@@ -603,7 +643,8 @@ impl HierarchyParser<'_, '_> {
                 found: format!("{}", names.len()),
             });
         }
-        let mut out: Vec<Channel> = Vec::with_capacity(count);
+        // Sized by the names actually present, never by the declared count.
+        let mut out: Vec<Channel> = Vec::with_capacity(names.len());
         for n in names {
             let c = Channel::parse(n).ok_or_else(|| BvhError::UnknownChannel {
                 line,
@@ -759,13 +800,26 @@ fn build_motion(
         }
     }
     let n_values = columns.len();
+    if specs.len() > n_values.saturating_add(MAX_JOINTS_WITHOUT_VALUES) {
+        return Err(BvhError::TooLarge {
+            line: frames_line,
+            detail: format!(
+                "{} joints but only {n_values} channels per frame; at most \
+                 {MAX_JOINTS_WITHOUT_VALUES} joints more than channels are accepted",
+                specs.len()
+            ),
+        });
+    }
     let describe = |col: usize| {
         let (j, c) = columns[col];
         format!("{} {}", specs[j].name, c.name())
     };
 
-    let mut root_positions = Vec::with_capacity(declared);
-    let mut rotations: Vec<Vec<UnitQuaternion<f64>>> = Vec::with_capacity(declared);
+    // `Frames:` is only a claim: reserve no more frames than there are lines left to hold them
+    // (each frame is one line), so a huge count cannot size an allocation.
+    let capacity = declared.min(lines.len() - i);
+    let mut root_positions = Vec::with_capacity(capacity);
+    let mut rotations: Vec<Vec<UnitQuaternion<f64>>> = Vec::with_capacity(capacity);
     // Non-root translation: first frame's values per column.
     let mut first_values: Vec<f64> = Vec::new();
     let mut offsets: Vec<Vector3<f64>> = specs.iter().map(|s| s.offset).collect();
@@ -848,7 +902,16 @@ fn build_motion(
         frame += 1;
     }
     if n_values == 0 && frame < declared {
-        // Trailing frame lines of a channel-less file may be missing altogether.
+        // Trailing frame lines of a channel-less file may be missing altogether, but only so
+        // many: nothing in the file backs those frames.
+        let unbacked = (declared - frame).saturating_mul(specs.len().max(1));
+        if unbacked > MAX_UNBACKED_JOINT_FRAMES {
+            return Err(BvhError::FrameCountMismatch {
+                line: frames_line,
+                declared,
+                found: frame,
+            });
+        }
         while frame < declared {
             root_positions.push(specs.first().map(|s| s.offset).unwrap_or_default() * scale);
             rotations.push(vec![UnitQuaternion::identity(); specs.len()]);

@@ -764,3 +764,26 @@ pub fn read_session_csv(path: impl AsRef<Path>) -> Result<CaptureSession, Format
     let text = std::fs::read_to_string(path).map_err(|e| FormatError::io(path, e))?;
     session_from_csv(&text)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Magnitudes a valid session cannot hold (its bounds are far below 1e21) are still written
+    /// in their shortest exact form, plain below 1e21 and scientific from it on.
+    #[test]
+    fn numbers_beyond_the_session_bounds_are_written_shortest_and_exact() {
+        for (x, text) in [
+            (123456.789e10, "1234567890000000"),
+            (1e21, "1e21"),
+            (f64::MAX, "1.7976931348623157e308"),
+            (-1e-7, "-1e-7"),
+            (1e-6, "0.000001"),
+        ] {
+            let mut out = String::new();
+            push_f64(&mut out, x);
+            assert_eq!(out, text);
+            assert_eq!(out.parse::<f64>().unwrap().to_bits(), x.to_bits());
+        }
+    }
+}
