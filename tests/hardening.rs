@@ -4,9 +4,7 @@
 
 mod common;
 
-use common::server::{
-    METRICS_TOKEN, TestServer, Ws, close_code, recv, send, train, upload_bvh,
-};
+use common::server::{METRICS_TOKEN, TestServer, Ws, close_code, recv, send, train, upload_bvh};
 use common::{data_dir, data_file};
 use futures_util::SinkExt;
 use posetrack::core::sensors::NoisePreset;
@@ -76,7 +74,11 @@ async fn healthy(s: &TestServer) {
 async fn a_huge_frame_count_in_a_bvh_header_is_an_error_not_an_abort() {
     let mut s = TestServer::start("huge-frames").await;
     let sid = subject(&s, "S").await;
-    for frames in ["1000000000000", "18446744073709551615", "99999999999999999999999"] {
+    for frames in [
+        "1000000000000",
+        "18446744073709551615",
+        "99999999999999999999999",
+    ] {
         let (st, e) = upload_file(&s, sid, "huge.bvh", bvh_with_frames(frames).into_bytes()).await;
         assert_eq!(st, 400, "Frames: {frames}: {e}");
         assert_eq!(e["error"]["details"]["file"], json!("huge.bvh"), "{e}");
@@ -145,7 +147,11 @@ async fn a_position_whose_arithmetic_overflows_is_refused_naming_the_field() {
         .post(&format!("/api/v1/subjects/{sid}/sessions"), &s.admin, &v)
         .await;
     assert_eq!(st, 400, "{e}");
-    assert_eq!(e["error"]["details"]["field"], json!("frames[0].position[0]"), "{e}");
+    assert_eq!(
+        e["error"]["details"]["field"],
+        json!("frames[0].position[0]"),
+        "{e}"
+    );
     assert_eq!(e["error"]["details"]["frame_index"], json!(0), "{e}");
     s.stop().await;
 }
@@ -299,7 +305,10 @@ struct Child {
     token: Option<String>,
 }
 
-async fn spawn_server(db: &std::path::Path, log: Option<&str>) -> (Child, tokio::process::ChildStderr) {
+async fn spawn_server(
+    db: &std::path::Path,
+    log: Option<&str>,
+) -> (Child, tokio::process::ChildStderr) {
     use tokio::io::AsyncBufReadExt;
     let mut cmd = tokio::process::Command::new(env!("CARGO_BIN_EXE_posetrack"));
     cmd.arg("serve")
@@ -381,7 +390,8 @@ async fn acknowledged_estimates_survive_kill_9_and_a_seq_never_names_two_estimat
         let f = data_file(&format!("{S16}/{n}.bvh"));
         form = form.part(
             "file",
-            reqwest::multipart::Part::bytes(std::fs::read(&f).unwrap()).file_name(format!("{n}.bvh")),
+            reqwest::multipart::Part::bytes(std::fs::read(&f).unwrap())
+                .file_name(format!("{n}.bvh")),
         );
     }
     let up: Value = c
@@ -501,7 +511,10 @@ async fn acknowledged_estimates_survive_kill_9_and_a_seq_never_names_two_estimat
         assert_eq!(p["seq"], json!(i as i64));
         let got = &received[&(i as i64)];
         for k in ["t", "x", "y", "z", "heading"] {
-            assert_eq!(p[k], got[k], "stored seq {i} differs from the received ({k})");
+            assert_eq!(
+                p[k], got[k],
+                "stored seq {i} differs from the received ({k})"
+            );
         }
     }
     srv2.child.start_kill().unwrap();
@@ -655,12 +668,20 @@ async fn names_are_validated_and_downloads_encode_them() {
             .await
             .unwrap();
         assert_eq!(r.status().as_u16(), 200);
-        let cd = r.headers()["content-disposition"].to_str().unwrap().to_string();
+        let cd = r.headers()["content-disposition"]
+            .to_str()
+            .unwrap()
+            .to_string();
         assert!(
-            cd.starts_with(&format!("attachment; filename=\"walk__ filename_evil.exe.{format}\"")),
+            cd.starts_with(&format!(
+                "attachment; filename=\"walk__ filename_evil.exe.{format}\""
+            )),
             "{cd}"
         );
-        assert!(cd.contains("filename*=UTF-8''walk%22%3B%20filename%3Devil%2Eexe"), "{cd}");
+        assert!(
+            cd.contains("filename*=UTF-8''walk%22%3B%20filename%3Devil%2Eexe"),
+            "{cd}"
+        );
     }
     for (name, status) in [
         ("x".repeat(201), 400),
@@ -705,9 +726,15 @@ async fn parse_errors_are_the_apis_json_naming_the_parameter() {
         ("/api/v1/subjects/99999999999999999999".to_string(), "id"),
         ("/api/v1/subjects/abc".to_string(), "id"),
         (format!("/api/v1/subjects/{sid}/track?to=null"), "to"),
-        (format!("/api/v1/subjects/{sid}/track?max_points=-1"), "max_points"),
+        (
+            format!("/api/v1/subjects/{sid}/track?max_points=-1"),
+            "max_points",
+        ),
         (format!("/api/v1/subjects/{sid}/track?nope=1"), "nope"),
-        (format!("/api/v1/subjects/{sid}/sessions/1/frames?format=xml"), "format"),
+        (
+            format!("/api/v1/subjects/{sid}/sessions/1/frames?format=xml"),
+            "format",
+        ),
     ] {
         let r = s
             .req(reqwest::Method::GET, &path, &s.admin)
@@ -734,8 +761,12 @@ async fn parse_errors_are_the_apis_json_naming_the_parameter() {
     assert_eq!(e["error"]["details"]["field"], json!("force"));
     let (st, e) = s
         .call(
-            s.req(reqwest::Method::PATCH, &format!("/api/v1/subjects/{sid}"), &s.admin)
-                .json(&json!(["renamed", {}])),
+            s.req(
+                reqwest::Method::PATCH,
+                &format!("/api/v1/subjects/{sid}"),
+                &s.admin,
+            )
+            .json(&json!(["renamed", {}])),
         )
         .await;
     assert_eq!(st, 400, "{e}");
@@ -763,9 +794,29 @@ async fn gateway_sockets_close_cleanly_and_leak_nothing() {
     let mut gw = s.ws("/api/v1/ws/gateway", &gwt).await;
     send(&mut gw, &json!({"type": "open", "subject_id": sid})).await;
     assert_eq!(recv(&mut gw).await["type"], json!("opened"));
-    let big = format!(r#"{{"type":"sample","t":0,"pad":"{}"}}"#, "x".repeat(10 << 20));
-    gw.send(Message::Text(big.into())).await.unwrap();
-    assert_eq!(close_code(&mut gw).await.0, 1009);
+    // The gateway writes a 10 MB frame while it reads, as a client with a sender and a receiver
+    // task does; it is told 1009 (the write itself may then fail: the server stops reading).
+    let big = format!(
+        r#"{{"type":"sample","t":0,"pad":"{}"}}"#,
+        "x".repeat(10 << 20)
+    );
+    let (mut tx, mut rx) = futures_util::StreamExt::split(gw);
+    let writer = tokio::spawn(async move { tx.send(Message::Text(big.into())).await });
+    let code = loop {
+        match tokio::time::timeout(
+            Duration::from_secs(30),
+            futures_util::StreamExt::next(&mut rx),
+        )
+        .await
+        .expect("an answer within 30 s")
+        {
+            Some(Ok(Message::Close(Some(f)))) => break u16::from(f.code),
+            Some(Ok(_)) => continue,
+            other => panic!("no close frame: {other:?}"),
+        }
+    };
+    assert_eq!(code, 1009);
+    let _ = writer.await;
     healthy(&s).await;
     s.stop().await;
 }
@@ -826,7 +877,8 @@ async fn tokens_in_urls_never_reach_the_log() {
 async fn upload_errors_carry_line_and_frame_in_details() {
     let mut s = TestServer::start("details").await;
     let sid = subject(&s, "S").await;
-    let text = bvh_with_frames("2").replace("0 0 0 0 0 0\n0 0 0 0 0 0\n", "0 0 0 0 0 0\n0 0 x 0 0 0\n");
+    let text =
+        bvh_with_frames("2").replace("0 0 0 0 0 0\n0 0 0 0 0 0\n", "0 0 0 0 0 0\n0 0 x 0 0 0\n");
     let (st, e) = upload_file(&s, sid, "bad.bvh", text.into_bytes()).await;
     assert_eq!(st, 400, "{e}");
     let d = &e["error"]["details"];
@@ -854,10 +906,43 @@ fn the_openapi_document_states_every_constraint_and_status() {
     assert_eq!(mp["schema"]["minimum"], json!(1), "{mp}");
     assert_eq!(mp["schema"]["maximum"], json!(100000), "{mp}");
     let schemas = &doc["components"]["schemas"];
-    assert_eq!(schemas["TrainRequest"]["properties"]["latent_dim"]["minimum"], json!(1));
-    assert_eq!(schemas["NewSubject"]["properties"]["name"]["minLength"], json!(1));
-    assert_eq!(schemas["NewSubject"]["properties"]["name"]["maxLength"], json!(200));
-    assert!(schemas["FramesFormat"]["enum"].is_array(), "{}", schemas["FramesFormat"]);
+    assert_eq!(
+        schemas["TrainRequest"]["properties"]["latent_dim"]["minimum"],
+        json!(1)
+    );
+    assert_eq!(
+        schemas["NewSubject"]["properties"]["name"]["minLength"],
+        json!(1)
+    );
+    assert_eq!(
+        schemas["NewSubject"]["properties"]["name"]["maxLength"],
+        json!(200)
+    );
+    let f = param(
+        "/api/v1/subjects/{id}/sessions/{session_id}/frames",
+        "get",
+        "format",
+    );
+    assert_eq!(f["in"], json!("query"), "{f}");
+    assert!(f.to_string().contains(r#""enum":["json","csv"]"#), "{f}");
+    for (path, name) in [
+        ("/api/v1/subjects/{id}/track", "max_points"),
+        ("/api/v1/subjects/{id}", "force"),
+        ("/api/v1/ws/live", "subjects"),
+    ] {
+        let method = if name == "force" { "delete" } else { "get" };
+        assert_eq!(
+            param(path, method, name)["in"],
+            json!("query"),
+            "{path} {name}"
+        );
+    }
+    // Every $ref resolves.
+    let text = doc.to_string();
+    for r in text.split("\"$ref\":\"#/components/schemas/").skip(1) {
+        let name = r.split('"').next().unwrap();
+        assert!(schemas.get(name).is_some(), "dangling $ref {name}");
+    }
     for (path, method, status) in [
         ("/api/v1/tokens", "post", "404"),
         ("/api/v1/tokens", "post", "422"),
@@ -866,7 +951,9 @@ fn the_openapi_document_states_every_constraint_and_status() {
         ("/api/v1/subjects/{id}/sessions", "post", "503"),
     ] {
         assert!(
-            doc["paths"][path][method]["responses"].get(status).is_some(),
+            doc["paths"][path][method]["responses"]
+                .get(status)
+                .is_some(),
             "{method} {path} documents {status}"
         );
     }
@@ -889,10 +976,14 @@ async fn a_failed_first_start_does_not_lock_the_operator_out() {
         assert!(!db.exists(), "{bind}: no database created");
     }
     // A start whose token never reached its operator (not marked shown).
-    let s1 = Server::start(ServerConfig::new(&db, "127.0.0.1:0")).await.unwrap();
+    let s1 = Server::start(ServerConfig::new(&db, "127.0.0.1:0"))
+        .await
+        .unwrap();
     let lost = s1.admin_token.clone().unwrap();
     s1.shutdown().await;
-    let s2 = Server::start(ServerConfig::new(&db, "127.0.0.1:0")).await.unwrap();
+    let s2 = Server::start(ServerConfig::new(&db, "127.0.0.1:0"))
+        .await
+        .unwrap();
     let fresh = s2.admin_token.clone().expect("a new first admin token");
     assert_ne!(fresh, lost);
     s2.admin_token_shown().await.unwrap();
@@ -900,12 +991,22 @@ async fn a_failed_first_start_does_not_lock_the_operator_out() {
     let st = |t: String| {
         let url = format!("http://{}/api/v1/subjects", s2.addr);
         let c = c.clone();
-        async move { c.get(url).bearer_auth(t).send().await.unwrap().status().as_u16() }
+        async move {
+            c.get(url)
+                .bearer_auth(t)
+                .send()
+                .await
+                .unwrap()
+                .status()
+                .as_u16()
+        }
     };
     assert_eq!(st(fresh.clone()).await, 200);
     assert_eq!(st(lost).await, 401, "the unshown token was replaced");
     s2.shutdown().await;
-    let s3 = Server::start(ServerConfig::new(&db, "127.0.0.1:0")).await.unwrap();
+    let s3 = Server::start(ServerConfig::new(&db, "127.0.0.1:0"))
+        .await
+        .unwrap();
     assert!(s3.admin_token.is_none(), "shown once, never again");
     s3.shutdown().await;
 }
@@ -964,8 +1065,9 @@ async fn metrics_are_scraped_and_parsed() {
     assert!(
         value(
             "posetrack_http_requests_total",
-            Some(("route", "/api/v1/subjects/{id}/sessions"))
-        ) >= 1.0
+            Some(("route", "/api/v1/subjects/:id/sessions"))
+        ) >= 1.0,
+        "{text}"
     );
     assert_eq!(value("posetrack_jobs_total", Some(("status", "done"))), 1.0);
     assert!(
@@ -977,7 +1079,13 @@ async fn metrics_are_scraped_and_parsed() {
         "the latency histogram"
     );
     let op = s.token("operator", &[]).await;
-    let r = s.http.get(s.url("/metrics")).bearer_auth(&op).send().await.unwrap();
+    let r = s
+        .http
+        .get(s.url("/metrics"))
+        .bearer_auth(&op)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 403);
     let r = s.http.get(s.url("/metrics")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 401);

@@ -838,7 +838,11 @@ async fn streams_survive_bad_samples_and_a_restart() {
     let r = recv(&mut gw).await;
     assert_eq!(r["resumed"], json!(true), "{r}");
     assert_eq!(r["next_seq"], json!(12));
-    assert_eq!(r["durable_seq"], json!(11), "a graceful stop stores everything");
+    assert_eq!(
+        r["durable_seq"],
+        json!(11),
+        "a graceful stop stores everything"
+    );
     // After a restart the stream continues from its checkpoint exactly as if never cut: the
     // estimate equals an uninterrupted tracker's on the same samples.
     let mut m = sample_json(&trial.frames[12]);

@@ -157,12 +157,10 @@ impl From<ServiceError> for ApiError {
             ServiceError::TooLarge { field, message } => {
                 ApiError::too_large(message).with("field", field)
             }
-            ServiceError::IdempotencyMismatch(m) => ApiError::new(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "idempotency_mismatch",
-                m,
-            )
-            .with("field", "Idempotency-Key"),
+            ServiceError::IdempotencyMismatch(m) => {
+                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "idempotency_mismatch", m)
+                    .with("field", "Idempotency-Key")
+            }
             ServiceError::Busy(m) => ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "busy", m),
             ServiceError::Internal(m) => internal_error(&m),
             ServiceError::Store(s) => internal_error(&s),

@@ -133,23 +133,39 @@ impl<T: DeserializeOwned + Send, S: Send + Sync> FromRequestParts<S> for ApiPath
         match axum::extract::Path::<T>::from_request_parts(parts, state).await {
             Ok(axum::extract::Path(v)) => Ok(ApiPath(v)),
             Err(PathRejection::FailedToDeserializePathParams(e)) => {
+                let raw: Vec<(String, String)> =
+                    match axum::extract::RawPathParams::from_request_parts(parts, state).await {
+                        Ok(r) => r
+                            .iter()
+                            .map(|(k, v)| (k.to_string(), v.to_string()))
+                            .collect(),
+                        Err(_) => Vec::new(),
+                    };
                 let kind = e.into_kind();
-                let field = path_field(&kind);
-                Err(ApiError::invalid(field, format!("path: {kind}")))
+                let field = path_field(&kind, &raw);
+                Err(ApiError::invalid(
+                    field.clone(),
+                    format!("path parameter {field}: {kind}"),
+                ))
             }
             Err(e) => Err(ApiError::internal_status(e.status(), e.body_text())),
         }
     }
 }
 
-fn path_field(kind: &axum::extract::path::ErrorKind) -> String {
+/// The path parameter an error is about: named by the error, or found by its position or value.
+fn path_field(kind: &axum::extract::path::ErrorKind, raw: &[(String, String)]) -> String {
     use axum::extract::path::ErrorKind;
+    let by = |pick: Option<&(String, String)>| pick.map(|(k, _)| k.clone());
     match kind {
         ErrorKind::ParseErrorAtKey { key, .. } | ErrorKind::DeserializeError { key, .. } => {
-            key.clone()
+            Some(key.clone())
         }
-        _ => "path".into(),
+        ErrorKind::ParseErrorAtIndex { index, .. } => by(raw.get(*index)),
+        ErrorKind::ParseError { value, .. } => by(raw.iter().find(|(_, v)| v == value)),
+        _ => None,
     }
+    .unwrap_or_else(|| "path".into())
 }
 
 /// The query string.

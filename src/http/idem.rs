@@ -61,15 +61,16 @@ where
     let status = StatusCode::from_u16(status).unwrap_or(StatusCode::OK);
     let mut r = (
         status,
-        [(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))],
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        )],
         body,
     )
         .into_response();
     if replayed {
-        r.headers_mut().insert(
-            "idempotent-replayed",
-            HeaderValue::from_static("true"),
-        );
+        r.headers_mut()
+            .insert("idempotent-replayed", HeaderValue::from_static("true"));
     }
     Ok(r)
 }

@@ -66,7 +66,10 @@ pub async fn security_headers(req: Request, next: Next) -> Response {
 /// dropped connection; the process and every other request go on.
 pub async fn catch_panics(req: Request, next: Next) -> Response {
     use futures_util::FutureExt;
-    match std::panic::AssertUnwindSafe(next.run(req)).catch_unwind().await {
+    match std::panic::AssertUnwindSafe(next.run(req))
+        .catch_unwind()
+        .await
+    {
         Ok(r) => r,
         Err(p) => {
             let msg = p
@@ -80,11 +83,16 @@ pub async fn catch_panics(req: Request, next: Next) -> Response {
 }
 
 /// Counts requests by method, route template and status, with their duration.
-pub async fn http_metrics(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+pub async fn http_metrics(
+    State(state): State<Arc<AppState>>,
+    req: Request,
+    next: Next,
+) -> Response {
+    // `{id}` written `:id`: braces in label values trip up some exposition-format parsers.
     let route = req
         .extensions()
         .get::<MatchedPath>()
-        .map(|m| m.as_str().to_string())
+        .map(|m| m.as_str().replace('{', ":").replace('}', ""))
         .unwrap_or_else(|| {
             if req.uri().path().starts_with("/docs") {
                 "/docs".into()
@@ -116,7 +124,9 @@ pub async fn metrics_auth(state: &AppState, headers: &HeaderMap) -> Result<(), A
         .and_then(|v| v.to_str().ok())
         .and_then(|h| h.trim().strip_prefix("Bearer "))
         .map(str::trim)
-        .ok_or_else(|| ApiError::unauthorized("a token is needed: Authorization: Bearer <token>"))?;
+        .ok_or_else(|| {
+            ApiError::unauthorized("a token is needed: Authorization: Bearer <token>")
+        })?;
     let hash = crate::service::token_hash(bearer);
     if state.metrics_token.as_deref() == Some(hash.as_str()) {
         return Ok(());

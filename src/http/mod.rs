@@ -287,10 +287,7 @@ impl Server {
         let (jobs_q, rx) = jobs::Jobs::new(metrics.jobs_queued.clone());
         let (stop, stop_rx) = tokio::sync::watch::channel(false);
         let mut app_state = AppState::new(store.clone(), hub, jobs_q, stop_rx.clone(), metrics);
-        app_state.metrics_token = cfg
-            .metrics_token
-            .as_deref()
-            .map(crate::service::token_hash);
+        app_state.metrics_token = cfg.metrics_token.as_deref().map(crate::service::token_hash);
         let state = Arc::new(app_state);
         for j in store.unfinished_jobs().await? {
             store

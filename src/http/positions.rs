@@ -52,6 +52,7 @@ pub const MAX_TRACK_POINTS: usize = 100_000;
 
 /// History filters.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct TrackQuery {
     /// Earliest sample time, seconds (inclusive); a finite number.
@@ -126,18 +127,16 @@ pub async fn track(
         .await?;
     let points = rows
         .iter()
-        .map(|r| {
-            TrackPoint {
-                stream_id: r.stream_id.clone(),
-                seq: r.seq,
-                t: r.t,
-                x: r.x,
-                y: r.y,
-                z: r.z,
-                heading: r.heading,
-                cluster: r.cluster,
-                gap: r.gap,
-            }
+        .map(|r| TrackPoint {
+            stream_id: r.stream_id.clone(),
+            seq: r.seq,
+            t: r.t,
+            x: r.x,
+            y: r.y,
+            z: r.z,
+            heading: r.heading,
+            cluster: r.cluster,
+            gap: r.gap,
         })
         .collect();
     Ok(Json(Track {

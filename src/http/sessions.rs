@@ -223,7 +223,9 @@ pub async fn upload_session(
         return Err(ApiError::new(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "unsupported_media_type",
-            format!("Content-Type {ctype:?}: expected application/json, text/csv or multipart/form-data"),
+            format!(
+                "Content-Type {ctype:?}: expected application/json, text/csv or multipart/form-data"
+            ),
         )
         .with("field", "Content-Type"));
     }
@@ -316,8 +318,11 @@ pub enum FramesFormat {
 
 /// `format=json` (default) or `csv`.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct FramesQuery {
+    /// `json` (default) or `csv`.
+    #[param(inline)]
     pub format: Option<FramesFormat>,
 }
 
@@ -362,7 +367,10 @@ pub async fn download_frames(
     match q.format.unwrap_or_default() {
         FramesFormat::Json => Ok((
             [
-                (header::CONTENT_TYPE, HeaderValue::from_static("application/json")),
+                (
+                    header::CONTENT_TYPE,
+                    HeaderValue::from_static("application/json"),
+                ),
                 (header::CONTENT_DISPOSITION, attachment(&name, "json")),
             ],
             Body::from(body),
@@ -370,8 +378,9 @@ pub async fn download_frames(
             .into_response()),
         FramesFormat::Csv => {
             let csv = tokio::task::spawn_blocking(move || {
-                let s = session_from_json(&body)
-                    .map_err(|e| ApiError::from(ServiceError::internal(format!("stored session: {e}"))))?;
+                let s = session_from_json(&body).map_err(|e| {
+                    ApiError::from(ServiceError::internal(format!("stored session: {e}")))
+                })?;
                 session_to_csv(&s).map_err(|e| {
                     ApiError::invalid(
                         "format",

@@ -139,7 +139,9 @@ pub async fn create_subject(
             subject_answer(row, StatusCode::CREATED)
         },
         |res, _| async move {
-            let row = store.subject(idem::resource_id(&res, "subject_id")?).await?;
+            let row = store
+                .subject(idem::resource_id(&res, "subject_id")?)
+                .await?;
             subject_answer(row, StatusCode::CREATED)
         },
     )
@@ -212,6 +214,7 @@ pub async fn update_subject(
 
 /// `?force=true` deletes a subject that has models.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct DeleteQuery {
     /// `true` or `false` (default).

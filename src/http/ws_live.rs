@@ -28,6 +28,7 @@ use tokio::sync::broadcast::error::{RecvError, TryRecvError};
 
 /// `subjects=1,2,3` (default: all).
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct LiveQuery {
     /// Comma-separated subject ids (at most 10,000); all subjects when absent.
@@ -122,10 +123,12 @@ fn subscription(text: &str) -> Result<Filter, ErrorMsg> {
     let m: OperatorIn = serde_path_to_error::deserialize(v).map_err(|e| {
         let (field, message) = path_and_message(e);
         ErrorMsg::bad_message(
-            format!(
-                "{message}; expected {{\"type\":\"subscribe\",\"subjects\":[ids] or null}}"
-            ),
-            if field.is_empty() { "type".into() } else { field },
+            format!("{message}; expected {{\"type\":\"subscribe\",\"subjects\":[ids] or null}}"),
+            if field.is_empty() {
+                "type".into()
+            } else {
+                field
+            },
         )
     })?;
     let OperatorIn::Subscribe { subjects } = m;

@@ -44,11 +44,7 @@ pub async fn load_sessions(
 }
 
 /// SHA-256 over the stored sessions' digests, in order: what a model was trained on.
-pub async fn sessions_digest(
-    store: &Store,
-    subject_id: i64,
-    ids: &[i64],
-) -> ServiceResult<String> {
+pub async fn sessions_digest(store: &Store, subject_id: i64, ids: &[i64]) -> ServiceResult<String> {
     let mut all = String::new();
     for &id in ids {
         all.push_str(&store.session(subject_id, id).await?.digest);
@@ -174,9 +170,9 @@ pub async fn run_evaluation(
         .map_err(|e| ServiceError::from(e).in_field("subject_id"))?;
     let version = match input.model_version {
         Some(v) => v,
-        None => subject
-            .active_version
-            .ok_or_else(|| ServiceError::invalid("model_version", "the subject has no model yet"))?,
+        None => subject.active_version.ok_or_else(|| {
+            ServiceError::invalid("model_version", "the subject has no model yet")
+        })?,
     };
     input.model_version = Some(version);
     let max_points = input.max_points.unwrap_or(DEFAULT_MAX_POINTS);

@@ -65,6 +65,14 @@ fn internal(e: impl std::fmt::Display) -> StreamError {
     StreamError::Internal(e.to_string())
 }
 
+/// A model that cannot be loaded: a conflict (no usable model, 4409) or internal.
+fn model_error(e: super::error::ServiceError) -> StreamError {
+    match e {
+        super::error::ServiceError::Conflict(m) => StreamError::Conflict(m),
+        other => internal(other),
+    }
+}
+
 /// What `open` asked for, stored with the stream.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct OpenParams {
@@ -137,7 +145,8 @@ pub async fn open(
         )));
     }
     if let Some(p) = params.initial_position
-        && p.iter().any(|v| !v.is_finite() || v.abs() > super::limits::MAX_COORDINATE_M)
+        && p.iter()
+            .any(|v| !v.is_finite() || v.abs() > super::limits::MAX_COORDINATE_M)
     {
         return Err(StreamError::Protocol(format!(
             "open: initial_position must be finite metres within {} m",
@@ -163,7 +172,10 @@ pub async fn open(
             "subject {subject_id} has no model to track with"
         )));
     };
-    let model = state.model(subject_id, version).await.map_err(internal)?;
+    let model = state
+        .model(subject_id, version)
+        .await
+        .map_err(model_error)?;
     let tracker = tracker_for(&model, &params, None)?;
     let id = super::new_stream_id();
     let initial = serde_json::to_string(&params).map_err(internal)?;
@@ -232,7 +244,7 @@ pub async fn resume(
     let model = state
         .model(row.subject_id, row.model_version)
         .await
-        .map_err(internal)?;
+        .map_err(model_error)?;
     let last = state
         .store
         .last_estimate_of_stream(&row.id)
@@ -373,7 +385,12 @@ impl Attached {
 impl Stepped {
     /// Publishes the positions (latest map, operators, writer) and returns the gateway's reply:
     /// `estimate` for a single sample, `estimates` for a batch, nothing for a single bad sample.
-    pub async fn publish(self, state: &AppState, batch: bool, durable_seq: i64) -> Option<GatewayOut> {
+    pub async fn publish(
+        self,
+        state: &AppState,
+        batch: bool,
+        durable_seq: i64,
+    ) -> Option<GatewayOut> {
         let msgs: Vec<EstimateMsg> = self.positions.iter().map(EstimateMsg::from).collect();
         if let Some(c) = self.checkpoint {
             state.hub.publish(self.positions, c).await;
@@ -384,10 +401,12 @@ impl Stepped {
                 durable_seq,
             })
         } else {
-            msgs.into_iter().next().map(|estimate| GatewayOut::Estimate {
-                estimate,
-                durable_seq,
-            })
+            msgs.into_iter()
+                .next()
+                .map(|estimate| GatewayOut::Estimate {
+                    estimate,
+                    durable_seq,
+                })
         }
     }
 }

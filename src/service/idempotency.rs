@@ -86,10 +86,7 @@ pub struct IdemRequest {
 
 /// Checks a key's form: 1 to 255 visible ASCII characters.
 pub fn check_key(key: &str) -> ServiceResult<()> {
-    if key.is_empty()
-        || key.len() > MAX_KEY_BYTES
-        || !key.bytes().all(|b| b.is_ascii_graphic())
-    {
+    if key.is_empty() || key.len() > MAX_KEY_BYTES || !key.bytes().all(|b| b.is_ascii_graphic()) {
         return Err(ServiceError::invalid(
             "Idempotency-Key",
             format!("Idempotency-Key must be 1 to {MAX_KEY_BYTES} visible ASCII characters"),
@@ -205,15 +202,13 @@ where
             Ok((a, false))
         }
         // A concurrent request with the same key committed first: answer as it did.
-        Err(ServiceError::Store(StoreError::KeyTaken)) => {
-            match prior(store, &r).await? {
-                Prior::Answered(a) => Ok((a, true)),
-                Prior::Created(res) => Ok((render(res, r).await?, true)),
-                Prior::Nothing => Err(ServiceError::Conflict(
-                    "a request with this Idempotency-Key is in progress".into(),
-                )),
-            }
-        }
+        Err(ServiceError::Store(StoreError::KeyTaken)) => match prior(store, &r).await? {
+            Prior::Answered(a) => Ok((a, true)),
+            Prior::Created(res) => Ok((render(res, r).await?, true)),
+            Prior::Nothing => Err(ServiceError::Conflict(
+                "a request with this Idempotency-Key is in progress".into(),
+            )),
+        },
         Err(e) => Err(e),
     }
 }
@@ -235,7 +230,10 @@ mod tests {
 
     #[test]
     fn fingerprints_separate_parts() {
-        assert_ne!(fingerprint("r", &[b"ab", b"c"]), fingerprint("r", &[b"a", b"bc"]));
+        assert_ne!(
+            fingerprint("r", &[b"ab", b"c"]),
+            fingerprint("r", &[b"a", b"bc"])
+        );
         assert_eq!(fingerprint("r", &[b"ab"]), fingerprint("r", &[b"ab"]));
         assert!(check_key("").is_err());
         assert!(check_key("a b").is_err());

@@ -198,8 +198,8 @@ pub fn from_asf_amc(
     let ao = AsfOptions::default();
     let name = session_name(opts, amc_file)?;
     let sk = parse_asf(asf, &ao).map_err(|e| mocap_error("asf", asf_file, &e, asf_location(&e)))?;
-    let m = parse_amc(amc, &sk, &ao)
-        .map_err(|e| mocap_error("amc", amc_file, &e, asf_location(&e)))?;
+    let m =
+        parse_amc(amc, &sk, &ao).map_err(|e| mocap_error("amc", amc_file, &e, asf_location(&e)))?;
     synthesize(&m, &opts.spec(), &name).map_err(|e| sensor_error(amc_file, e))
 }
 
@@ -364,9 +364,7 @@ pub fn body_session(source: &'static str, bytes: bytes::Bytes) -> ServiceResult<
 }
 
 /// Waits for a turn to parse a heavy upload (see [`HEAVY_UPLOADS`]); 503 after [`UPLOAD_WAIT`].
-pub async fn permit(
-    state: &super::AppState,
-) -> ServiceResult<tokio::sync::OwnedSemaphorePermit> {
+pub async fn permit(state: &super::AppState) -> ServiceResult<tokio::sync::OwnedSemaphorePermit> {
     match tokio::time::timeout(UPLOAD_WAIT, state.uploads.clone().acquire_owned()).await {
         Ok(Ok(p)) => Ok(p),
         Ok(Err(_)) => Err(ServiceError::internal("the upload semaphore is closed")),

@@ -89,7 +89,11 @@ pub async fn submit(
 
 /// Session ids of a training or evaluation request: 1 to [`limits::MAX_SESSION_IDS`], no
 /// repeats, each a session of the subject.
-pub async fn check_session_ids(state: &AppState, subject_id: i64, ids: &[i64]) -> ServiceResult<()> {
+pub async fn check_session_ids(
+    state: &AppState,
+    subject_id: i64,
+    ids: &[i64],
+) -> ServiceResult<()> {
     if ids.is_empty() {
         return Err(ServiceError::invalid(
             "session_ids",

@@ -31,7 +31,10 @@ pub fn check_name(field: &str, name: &str) -> ServiceResult<()> {
     if let Some(c) = name.chars().find(|c| c.is_control()) {
         return Err(ServiceError::invalid(
             field,
-            format!("{field} must not contain control characters (found U+{:04X})", c as u32),
+            format!(
+                "{field} must not contain control characters (found U+{:04X})",
+                c as u32
+            ),
         ));
     }
     Ok(())

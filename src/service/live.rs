@@ -5,9 +5,9 @@
 //! broadcast channel that operators read (a slow operator lags and skips ahead; the sender never
 //! waits), and (4) onto the writer's queue, which stores estimates in batched transactions.
 
+use super::metrics::Metrics;
 use crate::core::model::TranslationModel;
 use crate::core::tracker::{Estimate, Tracker};
-use super::metrics::Metrics;
 use crate::storage::{CheckpointRow, EstimateRow, Store};
 use serde::Serialize;
 use std::collections::HashMap;

@@ -272,9 +272,10 @@ mod tests {
                 initial_heading: Some(0.5)
             }
         );
-        let m: GatewayIn =
-            serde_json::from_str(r#"{"type":"sample","t":1.5,"orientations":[{"quat":[1,0,0,0]}]}"#)
-                .unwrap();
+        let m: GatewayIn = serde_json::from_str(
+            r#"{"type":"sample","t":1.5,"orientations":[{"quat":[1,0,0,0]}]}"#,
+        )
+        .unwrap();
         assert!(matches!(m, GatewayIn::Sample(SampleMsg { t, .. }) if t == 1.5));
         let m: GatewayIn = serde_json::from_str(
             r#"{"type":"samples","samples":[{"t":1,"orientations":[]},{"t":"x","orientations":[]},{"type":"sample","t":2,"orientations":[],"gyro":[0,0,0]}]}"#,

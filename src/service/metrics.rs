@@ -11,7 +11,7 @@ use prometheus_client::registry::Registry;
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct HttpLabels {
     pub method: String,
-    /// The route's template (`/api/v1/subjects/{id}`), so the label set stays bounded.
+    /// The route's template (`/api/v1/subjects/:id`), so the label set stays bounded.
     pub route: String,
     pub status: u16,
 }

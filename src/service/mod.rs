@@ -56,8 +56,12 @@ impl AppState {
     }
 
     /// A model version, parsed and checked once (a stored model that fails its checks, e.g. one
-    /// with a non-finite number, is an internal error, never tracked with).
-    pub async fn model(&self, subject_id: i64, version: i64) -> ServiceResult<Arc<TranslationModel>> {
+    /// with a non-finite number, is a conflict, never tracked with).
+    pub async fn model(
+        &self,
+        subject_id: i64,
+        version: i64,
+    ) -> ServiceResult<Arc<TranslationModel>> {
         if let Some(m) = self
             .models
             .lock()
@@ -67,12 +71,16 @@ impl AppState {
             return Ok(m.clone());
         }
         let body = self.store.model_body(subject_id, version).await?;
-        let m = TranslationModel::from_json(&body).map_err(|e| {
-            ServiceError::internal(format!("stored model {subject_id}/{version}: {e}"))
-        })?;
-        m.validate().map_err(|e| {
-            ServiceError::internal(format!("stored model {subject_id}/{version}: {e}"))
-        })?;
+        // A stored model that does not parse or fails its checks cannot be tracked with: a
+        // conflict of the stored state, never a panic or a model with NaN in a live tracker.
+        let unusable = |e: &dyn std::fmt::Display| {
+            tracing::error!(subject = subject_id, version, error = %e, "stored model is unusable");
+            ServiceError::Conflict(format!(
+                "model version {version} of subject {subject_id} cannot be used: {e}"
+            ))
+        };
+        let m = TranslationModel::from_json(&body).map_err(|e| unusable(&e))?;
+        m.validate().map_err(|e| unusable(&e))?;
         let m = Arc::new(m);
         self.models
             .lock()
@@ -94,11 +102,7 @@ impl AppState {
 /// model that fails them, e.g. with a non-finite number, is refused with a conflict).
 pub async fn activate(state: &AppState, subject_id: i64, version: i64) -> ServiceResult<()> {
     state.store.model(subject_id, version).await?;
-    if let Err(e) = state.model(subject_id, version).await {
-        return Err(ServiceError::Conflict(format!(
-            "model version {version} cannot be tracked with: {e}"
-        )));
-    }
+    state.model(subject_id, version).await?;
     state.store.activate(subject_id, version).await?;
     Ok(())
 }

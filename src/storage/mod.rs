@@ -398,7 +398,13 @@ impl Store {
     }
 
     /// Keeps the first answer of an idempotent request.
-    pub async fn idem_answer(&self, token_id: i64, key: &str, status: u16, body: &str) -> Result<()> {
+    pub async fn idem_answer(
+        &self,
+        token_id: i64,
+        key: &str,
+        status: u16,
+        body: &str,
+    ) -> Result<()> {
         sqlx::query(
             "UPDATE idempotency SET status = ?, response = ? WHERE token_id = ? AND key = ? \
              AND status IS NULL",
@@ -1295,7 +1301,9 @@ impl Store {
             .fetch(&self.pool);
         let mut i = 0usize;
         while let Some(&want) = next.peek() {
-            let Some(r) = rows.try_next().await? else { break };
+            let Some(r) = rows.try_next().await? else {
+                break;
+            };
             if i == want {
                 out.push(Self::estimate_from(&r));
                 next.next();
