@@ -97,7 +97,8 @@ fn multipart_error(name: &str, e: axum::extract::multipart::MultipartError) -> A
 
 /// Reads the multipart form: file parts as bytes, options parsed. Returns the upload and the
 /// parts that define it for an idempotency fingerprint (name, file name and bytes of each).
-async fn read_multipart(mut mp: Multipart) -> ApiResult<(Upload, Vec<Vec<u8>>)> {
+/// Public for the fuzz target of the upload path.
+pub async fn read_multipart(mut mp: Multipart) -> ApiResult<(Upload, Vec<Vec<u8>>)> {
     let mut up = Upload::default();
     let mut parts: Vec<Vec<u8>> = Vec::new();
     while let Some(field) = mp

@@ -8,8 +8,8 @@ use super::error::{ApiResult, ErrorBody};
 use crate::service::AppState;
 use crate::service::gateway::{self, Attached, OpenParams};
 use crate::service::messages::{
-    ErrorMsg, GatewayIn, GatewayOut, MAX_GATEWAY_MESSAGE_BYTES, SampleItem, close,
-    path_and_message, to_text,
+    GatewayIn, GatewayOut, Incoming, MAX_GATEWAY_MESSAGE_BYTES, SampleItem, close, parse_gateway,
+    to_text,
 };
 use crate::storage::{Role, TokenInfo};
 use axum::extract::State;
@@ -89,46 +89,6 @@ pub(super) fn too_big(e: &axum::Error) -> bool {
     false
 }
 
-/// What a text frame is, once parsed.
-enum Incoming {
-    Msg(GatewayIn),
-    /// A known type with bad content, or not JSON: answered with an error, the stream goes on.
-    Bad(ErrorMsg),
-    /// An unknown type: a protocol violation.
-    Unknown(String),
-}
-
-fn parse(text: &str) -> Incoming {
-    let v: serde_json::Value = match serde_json::from_str(text) {
-        Ok(v) => v,
-        Err(e) => return Incoming::Bad(ErrorMsg::bad_message(format!("not JSON: {e}"), "")),
-    };
-    let kind = v.get("type").and_then(|t| t.as_str()).map(str::to_owned);
-    match serde_path_to_error::deserialize::<_, GatewayIn>(v) {
-        Ok(m) => Incoming::Msg(m),
-        Err(e) => match kind.as_deref() {
-            Some(k) if GatewayIn::TYPES.contains(&k) => {
-                let (field, message) = path_and_message(e);
-                let code = if k == "sample" {
-                    "bad_sample"
-                } else {
-                    "bad_message"
-                };
-                Incoming::Bad(ErrorMsg {
-                    code,
-                    message: format!("{k}: {message}"),
-                    field,
-                    sample_index: None,
-                })
-            }
-            other => Incoming::Unknown(format!(
-                "unknown message type {other:?}; expected one of {:?}",
-                GatewayIn::TYPES
-            )),
-        },
-    }
-}
-
 /// The first frame: `open` or `resume`, else the close code and reason.
 async fn first(
     state: &AppState,
@@ -146,7 +106,7 @@ async fn first(
         Ok(Some(Ok(_))) => return Err((close::UNSUPPORTED, "only JSON text messages".into())),
     };
     let generation = state.hub.next_generation();
-    let r = match parse(text.as_str()) {
+    let r = match parse_gateway(text.as_str()) {
         Incoming::Msg(GatewayIn::Open {
             subject_id,
             initial_position,
@@ -216,7 +176,7 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
             }
             Some(Ok(_)) => continue,
         };
-        let (samples, batch) = match parse(text.as_str()) {
+        let (samples, batch) = match parse_gateway(text.as_str()) {
             Incoming::Msg(GatewayIn::Sample(s)) => (vec![SampleItem::Ok(s)], false),
             Incoming::Msg(GatewayIn::Samples { samples }) => (samples, true),
             Incoming::Msg(GatewayIn::Close) => {

@@ -4,7 +4,7 @@
 //!
 //! The subscription is a hash set, so the cost per estimate does not depend on how many ids an
 //! operator named; messages and subscriptions are capped
-//! ([`MAX_OPERATOR_MESSAGE_BYTES`], [`MAX_SUBSCRIPTION`]).
+//! ([`MAX_OPERATOR_MESSAGE_BYTES`], [`crate::service::messages::MAX_SUBSCRIPTION`]).
 
 use super::auth::Auth;
 use super::error::{ApiError, ApiResult, ErrorBody};
@@ -13,8 +13,8 @@ use super::ws_gateway::{close_with, send, stopped, too_big, upgrade_error};
 use crate::service::AppState;
 use crate::service::live::Position;
 use crate::service::messages::{
-    ErrorMsg, MAX_OPERATOR_MESSAGE_BYTES, MAX_SUBSCRIPTION, OperatorIn, OperatorOut, close,
-    path_and_message, to_text,
+    ErrorMsg, MAX_OPERATOR_MESSAGE_BYTES, OperatorOut, check_subscription, close, parse_operator,
+    to_text,
 };
 use crate::storage::Role;
 use axum::extract::State;
@@ -42,13 +42,8 @@ struct Filter(Option<HashSet<i64>>);
 
 impl Filter {
     fn new(ids: Option<Vec<i64>>) -> Result<Filter, String> {
-        match ids {
-            Some(v) if v.len() > MAX_SUBSCRIPTION => Err(format!(
-                "subjects: at most {MAX_SUBSCRIPTION} ids (subscribe with null for every subject)"
-            )),
-            Some(v) => Ok(Filter(Some(v.into_iter().collect()))),
-            None => Ok(Filter(None)),
-        }
+        check_subscription(ids.as_deref())?;
+        Ok(Filter(ids.map(|v| v.into_iter().collect())))
     }
     fn wants(&self, p: &Position) -> bool {
         self.0.as_ref().is_none_or(|s| s.contains(&p.subject_id))
@@ -118,21 +113,8 @@ async fn snapshot(state: &AppState, socket: &mut WebSocket, filter: &Filter) -> 
 
 /// A new subscription from an operator's text frame, or the error to send back.
 fn subscription(text: &str) -> Result<Filter, ErrorMsg> {
-    let v: serde_json::Value = serde_json::from_str(text)
-        .map_err(|e| ErrorMsg::bad_message(format!("not JSON: {e}"), ""))?;
-    let m: OperatorIn = serde_path_to_error::deserialize(v).map_err(|e| {
-        let (field, message) = path_and_message(e);
-        ErrorMsg::bad_message(
-            format!("{message}; expected {{\"type\":\"subscribe\",\"subjects\":[ids] or null}}"),
-            if field.is_empty() {
-                "type".into()
-            } else {
-                field
-            },
-        )
-    })?;
-    let OperatorIn::Subscribe { subjects } = m;
-    Filter::new(subjects).map_err(|m| ErrorMsg::bad_message(m, "subjects"))
+    let ids = parse_operator(text)?;
+    Filter::new(ids).map_err(|m| ErrorMsg::bad_message(m, "subjects"))
 }
 
 async fn connection(state: Arc<AppState>, filter: Filter, mut socket: WebSocket) {

@@ -78,6 +78,75 @@ impl GatewayIn {
     pub const TYPES: [&'static str; 5] = ["open", "resume", "sample", "samples", "close"];
 }
 
+/// A gateway's text frame, once parsed.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Incoming {
+    Msg(GatewayIn),
+    /// A known type with bad content, or not JSON: answered with an error, the stream goes on.
+    Bad(ErrorMsg),
+    /// An unknown type: a protocol violation (the socket closes with 4400).
+    Unknown(String),
+}
+
+/// Parses a gateway's text frame.
+pub fn parse_gateway(text: &str) -> Incoming {
+    let v: serde_json::Value = match serde_json::from_str(text) {
+        Ok(v) => v,
+        Err(e) => return Incoming::Bad(ErrorMsg::bad_message(format!("not JSON: {e}"), "")),
+    };
+    let kind = v.get("type").and_then(|t| t.as_str()).map(str::to_owned);
+    match serde_path_to_error::deserialize::<_, GatewayIn>(v) {
+        Ok(m) => Incoming::Msg(m),
+        Err(e) => match kind.as_deref() {
+            Some(k) if GatewayIn::TYPES.contains(&k) => {
+                let (field, message) = path_and_message(e);
+                let code = if k == "sample" {
+                    "bad_sample"
+                } else {
+                    "bad_message"
+                };
+                Incoming::Bad(ErrorMsg {
+                    code,
+                    message: format!("{k}: {message}"),
+                    field,
+                    sample_index: None,
+                })
+            }
+            other => Incoming::Unknown(format!(
+                "unknown message type {other:?}; expected one of {:?}",
+                GatewayIn::TYPES
+            )),
+        },
+    }
+}
+
+/// Parses an operator's text frame: its new subscription (`None` is every subject), or the
+/// error to send back. At most [`MAX_SUBSCRIPTION`] ids.
+pub fn parse_operator(text: &str) -> Result<Option<Vec<i64>>, ErrorMsg> {
+    let v: serde_json::Value = serde_json::from_str(text)
+        .map_err(|e| ErrorMsg::bad_message(format!("not JSON: {e}"), ""))?;
+    let m: OperatorIn = serde_path_to_error::deserialize(v).map_err(|e| {
+        let (field, message) = path_and_message(e);
+        ErrorMsg::bad_message(
+            format!("{message}; expected {{\"type\":\"subscribe\",\"subjects\":[ids] or null}}"),
+            if field.is_empty() { "type".into() } else { field },
+        )
+    })?;
+    let OperatorIn::Subscribe { subjects } = m;
+    check_subscription(subjects.as_deref()).map_err(|m| ErrorMsg::bad_message(m, "subjects"))?;
+    Ok(subjects)
+}
+
+/// A subscription's size.
+pub fn check_subscription(ids: Option<&[i64]>) -> Result<(), String> {
+    match ids {
+        Some(v) if v.len() > MAX_SUBSCRIPTION => Err(format!(
+            "subjects: at most {MAX_SUBSCRIPTION} ids (subscribe with null for every subject)"
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// A posture sample as the gateway sends it.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
