@@ -290,6 +290,30 @@ fn proc_stats(pid: &str) -> Option<(u64, u64)> {
     Some((rss, ticks))
 }
 
+/// (busy, total) jiffies of the whole machine (all CPUs), from /proc/stat.
+fn machine_cpu() -> Option<(u64, u64)> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let f: Vec<u64> = stat
+        .lines()
+        .next()?
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    let total: u64 = f.iter().take(8).sum();
+    let idle = f.get(3)? + f.get(4).copied().unwrap_or(0);
+    Some((total - idle, total))
+}
+
+fn loadavg1() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
 fn clk_tck() -> f64 {
     // SAFETY: sysconf has no preconditions.
     let t = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
@@ -1243,7 +1267,15 @@ async fn gateway(sh: Rc<Shared>, g: usize, subject: i64) -> Gw {
                 }
             }
         } };
-        let mut tick = tokio::time::interval_at(start.max(Instant::now()).into(), period);
+        // Ticks on the gateway's own phase (start + k periods), also after a reconnect.
+        let now = Instant::now();
+        let first_tick = if now <= start {
+            start
+        } else {
+            let k = ((now - start).as_secs_f64() / period.as_secs_f64()).ceil();
+            start + period.mul_f64(k)
+        };
+        let mut tick = tokio::time::interval_at(first_tick.into(), period);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
         loop {
             tokio::select! {
@@ -1400,6 +1432,9 @@ struct ResSample {
     server_cpu_pct: Option<f64>,
     gen_rss_mb: f64,
     gen_cpu_pct: f64,
+    /// Every process of the machine, in % of one CPU (200 = both of 2 CPUs busy).
+    machine_cpu_pct: Option<f64>,
+    loadavg_1m: Option<f64>,
 }
 
 async fn monitor(sh: Rc<Shared>) -> Vec<ResSample> {
@@ -1408,6 +1443,8 @@ async fn monitor(sh: Rc<Shared>) -> Vec<ResSample> {
     let mut last_t = Instant::now();
     let mut last_srv: Option<(u32, u64)> = None;
     let mut last_gen = proc_stats("self").map(|s| s.1).unwrap_or(0);
+    let ncpu = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
+    let mut last_machine = machine_cpu();
     while !sh.stop.get() {
         // Sleep 5 s in short steps so the end is noticed.
         for _ in 0..50 {
@@ -1433,12 +1470,22 @@ async fn monitor(sh: Rc<Shared>) -> Vec<ResSample> {
         let gen_s = proc_stats("self").unwrap_or((0, last_gen));
         let gen_cpu = (gen_s.1.saturating_sub(last_gen)) as f64 / tck / dt * 100.0;
         last_gen = gen_s.1;
+        let m = machine_cpu();
+        let machine_cpu_pct = match (m, last_machine) {
+            (Some((b, t)), Some((lb, lt))) if t > lt => {
+                Some((b - lb) as f64 / (t - lt) as f64 * ncpu * 100.0)
+            }
+            _ => None,
+        };
+        last_machine = m;
         out.push(ResSample {
             t_s: now.saturating_duration_since(sh.t0.get()).as_secs_f64(),
             server_rss_mb: srv.map(|s| s.0 as f64 / 1024.0),
             server_cpu_pct: srv_cpu,
             gen_rss_mb: gen_s.0 as f64 / 1024.0,
             gen_cpu_pct: gen_cpu,
+            machine_cpu_pct,
+            loadavg_1m: loadavg1(),
         });
     }
     out
@@ -1877,12 +1924,20 @@ fn report(
         .iter()
         .map(|r| {
             json!({"t_s": r.t_s, "server_rss_mb": r.server_rss_mb, "server_cpu_pct": r.server_cpu_pct,
-                   "generator_rss_mb": r.gen_rss_mb, "generator_cpu_pct": r.gen_cpu_pct})
+                   "generator_rss_mb": r.gen_rss_mb, "generator_cpu_pct": r.gen_cpu_pct,
+                   "machine_cpu_pct": r.machine_cpu_pct, "loadavg_1m": r.loadavg_1m})
         })
         .collect();
     let rss: Vec<f64> = res.iter().filter_map(|r| r.server_rss_mb).collect();
     let cpu: Vec<f64> = res.iter().filter_map(|r| r.server_cpu_pct).collect();
     let gcpu: Vec<f64> = res.iter().map(|r| r.gen_cpu_pct).collect();
+    let mcpu: Vec<f64> = res.iter().filter_map(|r| r.machine_cpu_pct).collect();
+    // What other processes used: the machine minus the server and the generator.
+    let others: Vec<f64> = res
+        .iter()
+        .filter_map(|r| Some(r.machine_cpu_pct? - r.server_cpu_pct? - r.gen_cpu_pct))
+        .collect();
+    let load: Vec<f64> = res.iter().filter_map(|r| r.loadavg_1m).collect();
     let ver_json = match &ver {
         Ok(v) => json!({
             "streams_checked": v.streams_checked, "streams_in_db": v.streams_in_db,
@@ -1969,7 +2024,10 @@ fn report(
         },
         "resources": {
             "server_rss_mb": stats_of(&rss), "server_cpu_pct": stats_of(&cpu),
-            "generator_cpu_pct": stats_of(&gcpu), "samples": res_json,
+            "generator_cpu_pct": stats_of(&gcpu), "machine_cpu_pct": stats_of(&mcpu),
+            "other_processes_cpu_pct": stats_of(&others), "loadavg_1m": stats_of(&load),
+            "cpu_note": "percent of one CPU; the machine has `machine.cpus` of them",
+            "samples": res_json,
         },
         "shutdown": {"status": stop_status, "seconds": stop_s},
         "verification": ver_json,
@@ -2047,6 +2105,12 @@ fn report(
         p(&j["resources"]["server_rss_mb"]),
         p(&j["resources"]["server_cpu_pct"]),
         p(&j["resources"]["generator_cpu_pct"])
+    );
+    println!(
+        "machine CPU % {}; other processes CPU % {}; load average {}",
+        p(&j["resources"]["machine_cpu_pct"]),
+        p(&j["resources"]["other_processes_cpu_pct"]),
+        p(&j["resources"]["loadavg_1m"])
     );
     println!(
         "server RSS over time (MB, every 5 s): {}",
