@@ -1281,26 +1281,26 @@ async fn gateway(sh: Rc<Shared>, g: usize, subject: i64) -> Gw {
             tokio::select! {
                 _ = tick.tick() => {
                     let now = Instant::now();
-                    if now >= end && st.sent_next >= total && st.recv_next >= total {
-                        // Everything answered: close the stream.
+                    let done = now >= end && st.sent_next >= total && st.recv_next >= total;
+                    if done || now > give_up {
+                        // Close the stream; what is still in flight is answered before `closed`.
                         let _ = tx.send(Message::Text(r#"{"type":"close"}"#.into())).await;
                         let deadline = Instant::now() + Duration::from_secs(30);
-                        loop {
+                        let mut how = loop {
                             match tokio::time::timeout_at(deadline.into(), rx.next()).await {
                                 Ok(Some(Ok(Message::Text(t)))) => on_reply(&sh, &mut st, t.as_str(), start),
-                                Ok(Some(Ok(Message::Close(c)))) => { st.final_close = Some(close_label(&c)); break; }
+                                Ok(Some(Ok(Message::Close(c)))) => break close_label(&c),
                                 Ok(Some(Ok(_))) => {}
-                                Ok(Some(Err(e))) => { st.final_close = Some(format!("error: {e}")); break; }
-                                Ok(None) => { st.final_close = Some("eof".into()); break; }
-                                Err(_) => { st.final_close = Some("no close within 30 s".into()); break; }
+                                Ok(Some(Err(e))) => break format!("error: {e}"),
+                                Ok(None) => break "eof".into(),
+                                Err(_) => break "no close within 30 s".into(),
                             }
+                        };
+                        if !done {
+                            st.undelivered = total - st.recv_next.min(total);
+                            how = format!("{how} (gave up at the end of the drain period)");
                         }
-                        break 'conn;
-                    }
-                    if now > give_up {
-                        st.undelivered = total - st.recv_next.min(total);
-                        let _ = tx.send(Message::Text(r#"{"type":"close"}"#.into())).await;
-                        st.final_close = Some("gave up at the end of the drain period".into());
+                        st.final_close = Some(how);
                         break 'conn;
                     }
                     if !send_due(&sh, &mut st, &mut tx, start, total).await {
