@@ -10,7 +10,8 @@
 //! gateways received. Figures in BENCHMARKS.md ("Soak and fault").
 //!
 //! ```sh
-//! cargo build --release --bin posetrack          # the server it runs (built here if missing or older than src/)
+//! # cargo bench builds target/release/posetrack too; the bench also runs
+//! # `cargo build --release --bin posetrack` itself if that binary is missing or older than src/.
 //! cargo bench --bench soak -- --gateways 20 --duration-s 30 --kill-at-s 15     # a quick look
 //! cargo bench --bench soak -- [--gateways 1000] [--rate-hz 100] [--duration-s 600] \
 //!     [--operators 4] [--kill-at-s 300 | --kill-at-s none] [--batch 1]
