@@ -384,7 +384,8 @@ fn server_binary() -> Result<PathBuf, String> {
         .ok_or("where is target/release?")?;
     let bin = release.join("posetrack");
     let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let src_time = newest_mtime(&manifest.join("src")).max(newest_mtime(&manifest.join("migrations")));
+    let src_time =
+        newest_mtime(&manifest.join("src")).max(newest_mtime(&manifest.join("migrations")));
     let bin_time = std::fs::metadata(&bin).and_then(|m| m.modified()).ok();
     if bin_time.is_none() || bin_time < src_time {
         println!(
@@ -1006,7 +1007,9 @@ async fn handshake(sh: &Shared, st: &mut Gw) -> Result<(Tx, Rx), Hs> {
                 if r.ty != "opened" {
                     return Err(Hs::Fatal(format!("expected opened, got {t}")));
                 }
-                let next = r.next_seq.ok_or(Hs::Fatal("opened without next_seq".into()))?;
+                let next = r
+                    .next_seq
+                    .ok_or(Hs::Fatal("opened without next_seq".into()))?;
                 let devices = r.devices.unwrap_or_default();
                 sh.trial.devices(&devices).map_err(Hs::Fatal)?;
                 st.note_durable(r.durable_seq, next);
@@ -1041,7 +1044,10 @@ async fn handshake(sh: &Shared, st: &mut Gw) -> Result<(Tx, Rx), Hs> {
                 let (code, why) = c
                     .map(|f| (u16::from(f.code), f.reason.to_string()))
                     .unwrap_or((1005, String::new()));
-                let e = format!("closed {code} on {}: {why}", if first { "open" } else { "resume" });
+                let e = format!(
+                    "closed {code} on {}: {why}",
+                    if first { "open" } else { "resume" }
+                );
                 // 1001/1011/1013: the service is stopping or unwell; try again. Else it is final.
                 return Err(if matches!(code, 1001 | 1011 | 1012 | 1013) {
                     Hs::Retry(e)
@@ -1251,23 +1257,27 @@ async fn gateway(sh: Rc<Shared>, g: usize, subject: i64) -> Gw {
             break;
         }
         // Connect and resume, retrying until the end of the drain period.
-        let (mut tx, mut rx) = if let Some(p) = conn.take() { p } else { loop {
-            match handshake(&sh, &mut st).await {
-                Ok(p) => break p,
-                Err(Hs::Fatal(e)) => {
-                    st.fatal = Some(e);
-                    break 'conn;
-                }
-                Err(Hs::Retry(e)) => {
-                    st.connect_failures += 1;
-                    if Instant::now() > give_up {
-                        st.fatal = Some(format!("could not reconnect before the end: {e}"));
+        let (mut tx, mut rx) = if let Some(p) = conn.take() {
+            p
+        } else {
+            loop {
+                match handshake(&sh, &mut st).await {
+                    Ok(p) => break p,
+                    Err(Hs::Fatal(e)) => {
+                        st.fatal = Some(e);
                         break 'conn;
                     }
-                    sleep(Duration::from_millis(200 + (g % 50) as u64 * 4)).await;
+                    Err(Hs::Retry(e)) => {
+                        st.connect_failures += 1;
+                        if Instant::now() > give_up {
+                            st.fatal = Some(format!("could not reconnect before the end: {e}"));
+                            break 'conn;
+                        }
+                        sleep(Duration::from_millis(200 + (g % 50) as u64 * 4)).await;
+                    }
                 }
             }
-        } };
+        };
         // Ticks on the gateway's own phase (start + k periods), also after a reconnect.
         let now = Instant::now();
         let first_tick = if now <= start {
@@ -1444,7 +1454,9 @@ async fn monitor(sh: Rc<Shared>) -> Vec<ResSample> {
     let mut last_t = Instant::now();
     let mut last_srv: Option<(u32, u64)> = None;
     let mut last_gen = proc_stats("self").map(|s| s.1).unwrap_or(0);
-    let ncpu = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
+    let ncpu = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1) as f64;
     let mut last_machine = machine_cpu();
     while !sh.stop.get() {
         // Sleep 5 s in short steps so the end is noticed.
@@ -1458,9 +1470,7 @@ async fn monitor(sh: Rc<Shared>) -> Vec<ResSample> {
         let dt = (now - last_t).as_secs_f64();
         last_t = now;
         let pid = sh.server_pid.get();
-        let srv = (pid != 0)
-            .then(|| proc_stats(&pid.to_string()))
-            .flatten();
+        let srv = (pid != 0).then(|| proc_stats(&pid.to_string())).flatten();
         let srv_cpu = match (srv, last_srv) {
             (Some((_, ticks)), Some((lp, lt))) if lp == pid => {
                 Some((ticks.saturating_sub(lt)) as f64 / tck / dt * 100.0)
@@ -1833,8 +1843,21 @@ async fn run(cfg: Config) -> Result<(), String> {
         let _ = std::fs::remove_dir_all(&dir);
     }
     report(
-        &cfg, &sh, &su, &gws_out, &ops_out, &res, restart, ver, verify_s, streaming_s,
-        stop_status, stop_s, &out_dir, stamp, &db,
+        &cfg,
+        &sh,
+        &su,
+        &gws_out,
+        &ops_out,
+        &res,
+        restart,
+        ver,
+        verify_s,
+        streaming_s,
+        stop_status,
+        stop_s,
+        &out_dir,
+        stamp,
+        &db,
     )
 }
 
@@ -1887,7 +1910,10 @@ fn report(
     let since_kill = |i: Option<Instant>| -> Option<f64> {
         Some(i?.saturating_duration_since(killed?).as_secs_f64())
     };
-    let resumed: Vec<f64> = gws.iter().filter_map(|g| since_kill(g.resumed_at)).collect();
+    let resumed: Vec<f64> = gws
+        .iter()
+        .filter_map(|g| since_kill(g.resumed_at))
+        .collect();
     let first_est: Vec<f64> = gws
         .iter()
         .filter_map(|g| since_kill(g.first_est_after_resume))
@@ -2059,10 +2085,7 @@ fn report(
         cfg.replay,
         sh.trial.nframes()
     );
-    println!(
-        "setup: {:.1} s; streaming {:.1} s",
-        su.total_s, streaming_s
-    );
+    println!("setup: {:.1} s; streaming {:.1} s", su.total_s, streaming_s);
     println!(
         "answered {} of {} samples ({} undelivered); {} resent, {} delayed (held > 1 period), max delay {:.1} ms",
         answered,
@@ -2095,7 +2118,11 @@ fn report(
         j["out_of_order"],
         j["t_mismatch_on_receipt"]
     );
-    println!("disconnects {}; final close {}", p(&j["disconnects"]), p(&j["final_close"]));
+    println!(
+        "disconnects {}; final close {}",
+        p(&j["disconnects"]),
+        p(&j["final_close"])
+    );
     if !fatal.is_empty() {
         println!("gave up: {} gateways, e.g. {}", fatal.len(), fatal[0]);
     }
