@@ -179,7 +179,7 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
         let (samples, batch) = match parse_gateway(text.as_str()) {
             Incoming::Msg(GatewayIn::Sample(s)) => (vec![SampleItem::Ok(s)], false),
             Incoming::Msg(GatewayIn::Samples { samples }) => (samples, true),
-            Incoming::Msg(GatewayIn::Close) => {
+            Incoming::Msg(GatewayIn::Close {}) => {
                 match stream.close(state).await {
                     Ok(n) => {
                         let closed = GatewayOut::Closed {

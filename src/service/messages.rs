@@ -68,8 +68,9 @@ pub enum GatewayIn {
     Sample(SampleMsg),
     /// A batch; each element is parsed on its own, so one bad sample does not lose the others.
     Samples { samples: Vec<SampleItem> },
-    /// End the stream: everything stored, no resume.
-    Close,
+    /// End the stream: everything stored, no resume. (A struct variant, so that unknown fields
+    /// are refused as in the others.)
+    Close {},
 }
 
 impl GatewayIn {
@@ -129,7 +130,11 @@ pub fn parse_operator(text: &str) -> Result<Option<Vec<i64>>, ErrorMsg> {
         let (field, message) = path_and_message(e);
         ErrorMsg::bad_message(
             format!("{message}; expected {{\"type\":\"subscribe\",\"subjects\":[ids] or null}}"),
-            if field.is_empty() { "type".into() } else { field },
+            if field.is_empty() {
+                "type".into()
+            } else {
+                field
+            },
         )
     })?;
     let OperatorIn::Subscribe { subjects } = m;
