@@ -90,6 +90,7 @@ fn evaluation_of(r: EvaluationRow) -> Evaluation {
     params(("Idempotency-Key" = Option<String>, Header, description = "Makes a retry safe: the same key with the same body answers the first answer again (24 hours)")),
     responses((status = 201, body = Evaluation, description = "Run and stored; `result` is an EvaluationResult"),
               (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+              (status = 409, body = ErrorBody, description = "The subject has no model yet, or the model cannot be used"),
               (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
               (status = 422, body = ErrorBody, description = "The Idempotency-Key was used with another request"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),

@@ -119,27 +119,106 @@ fn api() -> OpenApiRouter<Arc<AppState>> {
         .routes(routes!(ws_live::live_ws))
 }
 
-/// The OpenAPI document (what `/api/v1/openapi.json` serves and `openapi/openapi.json` holds).
-pub fn openapi() -> utoipa::openapi::OpenApi {
-    api().into_openapi()
+/// The OpenAPI document (what `/api/v1/openapi.json` serves and `openapi/openapi.json` holds):
+/// the generated one, completed by [`complete`].
+pub fn openapi() -> serde_json::Value {
+    let mut v = serde_json::to_value(api().into_openapi()).unwrap_or_default();
+    complete(&mut v);
+    v
+}
+
+/// What the annotations cannot say, added to the generated document in one place:
+/// - a 400 on every operation with parameters or a body (the extractors answer it, naming the
+///   parameter, for anything that does not parse);
+/// - the Idempotency-Key header's form;
+/// - `clusters` and `cluster_fraction` not both (non-null) in a training request, and each
+///   session once;
+/// - `subjects` only for gateway tokens.
+fn complete(v: &mut serde_json::Value) {
+    use serde_json::json;
+    let bad_request = json!({
+        "description": "A path or query parameter, a header or the body that does not parse or is out of range; `details.field` names it",
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
+    });
+    if let Some(paths) = v["paths"].as_object_mut() {
+        for item in paths.values_mut() {
+            let Some(ops) = item.as_object_mut() else {
+                continue;
+            };
+            for op in ops.values_mut() {
+                // OpenAPI requires a description on every response.
+                if let Some(rs) = op["responses"].as_object_mut() {
+                    for (status, r) in rs.iter_mut() {
+                        if r.get("description").is_none() {
+                            r["description"] = json!(status_text(status));
+                        }
+                    }
+                }
+                let has_input = op.get("requestBody").is_some()
+                    || op["parameters"].as_array().is_some_and(|a| !a.is_empty());
+                if has_input && op["responses"].get("400").is_none() {
+                    op["responses"]["400"] = bad_request.clone();
+                }
+                if let Some(params) = op["parameters"].as_array_mut() {
+                    for p in params {
+                        if p["name"] == "Idempotency-Key" {
+                            p["schema"] = json!({
+                                "type": "string", "minLength": 1,
+                                "maxLength": crate::service::idempotency::MAX_KEY_BYTES,
+                                "pattern": "^[!-~]+$"
+                            });
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let schemas = &mut v["components"]["schemas"];
+    // Each session once (the annotations have no uniqueItems).
+    for name in ["TrainRequest", "EvaluationRequest"] {
+        if schemas[name]["properties"].get("session_ids").is_some() {
+            schemas[name]["properties"]["session_ids"]["uniqueItems"] = json!(true);
+        }
+    }
+    if schemas.get("TrainRequest").is_some() {
+        schemas["TrainRequest"]["not"] = json!({
+            "description": "clusters and cluster_fraction together",
+            "required": ["clusters", "cluster_fraction"],
+            "properties": {"clusters": {"type": "integer"}, "cluster_fraction": {"type": "number"}}
+        });
+    }
+    if schemas.get("NewToken").is_some() {
+        schemas["NewToken"]["anyOf"] = json!([
+            {"properties": {"role": {"const": "gateway"}}},
+            {"properties": {"subjects": {"maxItems": 0}}}
+        ]);
+    }
+}
+
+/// The reason phrase of a status code in a response map ("404" -> "Not Found").
+fn status_text(status: &str) -> &'static str {
+    status
+        .parse::<u16>()
+        .ok()
+        .and_then(|s| axum::http::StatusCode::from_u16(s).ok())
+        .and_then(|s| s.canonical_reason())
+        .unwrap_or("")
 }
 
 /// The OpenAPI document as committed: pretty JSON with a final newline.
 pub fn openapi_json() -> String {
-    let mut s = openapi()
-        .to_pretty_json()
-        .expect("the OpenAPI document serialises");
+    let mut s = serde_json::to_string_pretty(&openapi()).unwrap_or_default();
     s.push('\n');
     s
 }
 
 /// The whole application.
 pub fn router(state: Arc<AppState>, static_dir: PathBuf) -> axum::Router {
-    let (api_router, doc) = api().split_for_parts();
+    let (api_router, _) = api().split_for_parts();
     api_router
         .route("/metrics", axum::routing::get(metrics))
         .route("/api/v1/{*rest}", axum::routing::any(no_such_route))
-        .merge(SwaggerUi::new("/docs").url("/api/v1/openapi.json", doc))
+        .merge(SwaggerUi::new("/docs").external_url_unchecked("/api/v1/openapi.json", openapi()))
         .fallback_service(ServeDir::new(static_dir).append_index_html_on_directories(true))
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(axum::middleware::from_fn_with_state(

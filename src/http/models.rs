@@ -52,9 +52,11 @@ pub struct TrainRequest {
     pub centre: Option<bool>,
     /// An intercept per cluster map (default false).
     pub intercept: Option<bool>,
-    /// Ridge regularisation (default 0).
+    /// Ridge regularisation (default 0), at least 0.
+    #[schema(minimum = 0.0)]
     pub ridge: Option<f64>,
-    /// Gap limit in seconds (default 1).
+    /// Gap limit in seconds (default 1), above 0.
+    #[schema(exclusive_minimum = 0.0)]
     pub max_gap_s: Option<f64>,
 }
 

@@ -55,13 +55,18 @@ impl From<SubjectRow> for Subject {
 #[serde(deny_unknown_fields)]
 pub struct NewSubject {
     /// 1 to 200 characters, not blank, no control characters.
-    #[schema(min_length = 1, max_length = 200)]
+    #[schema(
+        min_length = 1,
+        max_length = 200,
+        pattern = r"^[^\u0000-\u001F\u007F-\u009F]*[^\s\u0000-\u001F\u007F-\u009F][^\u0000-\u001F\u007F-\u009F]*$"
+    )]
     pub name: String,
+    /// Free metadata: a JSON object of at most 16 KiB.
     #[serde(default)]
     #[schema(value_type = Option<Object>)]
     pub metadata: Option<serde_json::Value>,
     #[serde(default)]
-    #[schema(value_type = Option<Object>)]
+    #[schema(value_type = Option<SegmentLengthsDoc>)]
     pub segment_lengths: Option<serde_json::Value>,
 }
 
@@ -70,12 +75,17 @@ pub struct NewSubject {
 #[serde(deny_unknown_fields)]
 pub struct SubjectUpdate {
     /// 1 to 200 characters, not blank, no control characters.
-    #[schema(min_length = 1, max_length = 200)]
+    #[schema(
+        min_length = 1,
+        max_length = 200,
+        pattern = r"^[^\u0000-\u001F\u007F-\u009F]*[^\s\u0000-\u001F\u007F-\u009F][^\u0000-\u001F\u007F-\u009F]*$"
+    )]
     pub name: Option<String>,
+    /// Free metadata: a JSON object of at most 16 KiB.
     #[schema(value_type = Option<Object>)]
     pub metadata: Option<serde_json::Value>,
     #[serde(default, deserialize_with = "some_or_null")]
-    #[schema(value_type = Option<Object>)]
+    #[schema(value_type = Option<SegmentLengthsDoc>)]
     pub segment_lengths: Option<Option<serde_json::Value>>,
 }
 
@@ -83,6 +93,25 @@ fn some_or_null<'de, D: serde::Deserializer<'de>>(
     d: D,
 ) -> Result<Option<Option<serde_json::Value>>, D::Error> {
     Ok(Some(Option::deserialize(d)?))
+}
+
+/// Lower-body segment lengths in metres, each in (0, 100].
+#[derive(ToSchema)]
+#[schema(as = SegmentLengths)]
+#[allow(dead_code)]
+pub struct SegmentLengthsDoc {
+    /// Distance between the two hip joints.
+    #[schema(exclusive_minimum = 0.0, maximum = 100.0)]
+    hip_width: f64,
+    /// Hip to knee.
+    #[schema(exclusive_minimum = 0.0, maximum = 100.0)]
+    thigh: f64,
+    /// Knee to ankle.
+    #[schema(exclusive_minimum = 0.0, maximum = 100.0)]
+    shank: f64,
+    /// Ankle to toe joint.
+    #[schema(exclusive_minimum = 0.0, maximum = 100.0)]
+    foot: f64,
 }
 
 fn check_lengths(v: &serde_json::Value) -> ApiResult<()> {
@@ -246,10 +275,17 @@ pub async fn delete_subject(
 #[serde(deny_unknown_fields)]
 pub struct NewToken {
     pub role: Role,
-    /// For gateways: the subjects it may stream for.
+    /// For gateways (only): the subjects it may stream for, at most 10,000, each existing.
     #[serde(default)]
+    #[schema(max_items = 10000)]
     pub subjects: Vec<i64>,
+    /// 1 to 200 characters, not blank, no control characters.
     #[serde(default)]
+    #[schema(
+        min_length = 1,
+        max_length = 200,
+        pattern = r"^[^\u0000-\u001F\u007F-\u009F]*[^\s\u0000-\u001F\u007F-\u009F][^\u0000-\u001F\u007F-\u009F]*$"
+    )]
     pub label: Option<String>,
 }
 

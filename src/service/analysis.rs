@@ -171,7 +171,10 @@ pub async fn run_evaluation(
     let version = match input.model_version {
         Some(v) => v,
         None => subject.active_version.ok_or_else(|| {
-            ServiceError::invalid("model_version", "the subject has no model yet")
+            ServiceError::Conflict(format!(
+                "subject {} has no model yet; train one first",
+                input.subject_id
+            ))
         })?,
     };
     input.model_version = Some(version);

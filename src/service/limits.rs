@@ -22,7 +22,10 @@ pub const MAX_TOKEN_SUBJECTS: usize = 10_000;
 /// a name would break the `Content-Disposition` of a download, and no name needs one).
 pub fn check_name(field: &str, name: &str) -> ServiceResult<()> {
     let n = name.chars().count();
-    if name.trim().is_empty() || n > MAX_NAME_CHARS {
+    // Blank as JSON Schema's `\s` reads it (the document's pattern): Unicode white space and
+    // U+FEFF.
+    let blank = name.chars().all(|c| c.is_whitespace() || c == '\u{feff}');
+    if blank || n > MAX_NAME_CHARS {
         return Err(ServiceError::invalid(
             field,
             format!("{field} must be 1 to {MAX_NAME_CHARS} characters, not blank (got {n})"),
