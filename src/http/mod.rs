@@ -159,7 +159,7 @@ fn complete(v: &mut serde_json::Value) {
                 if has_input && op["responses"].get("400").is_none() {
                     op["responses"]["400"] = bad_request.clone();
                 }
-                if let Some(params) = op["parameters"].as_array_mut() {
+                if let Some(params) = op.get_mut("parameters").and_then(|p| p.as_array_mut()) {
                     for p in params {
                         if p["name"] == "Idempotency-Key" {
                             p["schema"] = json!({
