@@ -562,3 +562,21 @@ fn an_amc_against_a_skeleton_of_many_dofless_bones_is_refused() {
         "{e}"
     );
 }
+
+/// A BVH root at 1e308 cm is a finite motion, but the virtual sensors' session is out of range
+/// (1e306 m; its accelerations overflow): validation names the field instead of letting the
+/// distance and training overflow.
+#[test]
+fn a_bvh_root_far_out_of_range_gives_a_session_that_validation_refuses() {
+    use posetrack::core::sensors::{VirtualSensorSpec, synthesize};
+    let text = small_bvh("2").replace("0 90 0 0 0 0 10", "1e308 90 0 0 0 0 10");
+    let m = parse_bvh(&text, &BvhOptions::default()).unwrap();
+    let spec = VirtualSensorSpec {
+        devices: vec!["pelvis".into(), "knee".into()],
+        ..Default::default()
+    };
+    let s = synthesize(&m, &spec, "far").unwrap();
+    let e = s.validate().unwrap_err();
+    assert_eq!(e.frame_index(), Some(0), "{e}");
+    assert!(e.field().starts_with("frames[0].position["), "{e}");
+}
