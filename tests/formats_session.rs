@@ -931,3 +931,26 @@ fn json_numbers_beyond_their_types_name_their_path() {
     assert_eq!(e.frame_index(), Some(1));
     assert!(e.to_string().contains("frames[1].t"), "{e}");
 }
+
+/// Column and device lookups are by set and map, not by scanning: a header of 50,001 columns
+/// (12,500 devices) used to take about n^2 = 2.5e9 comparisons. Checked for the result here; the
+/// time is what the fuzzers' 10 s timeout watches.
+#[test]
+fn a_csv_with_fifty_thousand_columns_is_read() {
+    let n = 12_500;
+    let mut text = String::from("t");
+    for d in 0..n {
+        text.push_str(&format!(",d{d}.qw,d{d}.qx,d{d}.qy,d{d}.qz"));
+    }
+    text.push('\n');
+    for t in 0..2 {
+        text.push_str(&t.to_string());
+        text.push_str(&",1,0,0,0".repeat(n));
+        text.push('\n');
+    }
+    let start = std::time::Instant::now();
+    let s = session_from_csv(&text).unwrap();
+    assert_eq!((s.devices.len(), s.frames.len()), (n, 2));
+    assert_eq!(s.devices[n - 1].name, format!("d{}", n - 1));
+    assert!(start.elapsed().as_secs() < 30, "{:?}", start.elapsed());
+}

@@ -380,6 +380,8 @@ impl CaptureSession {
                 message: "at least one device is needed".into(),
             });
         }
+        // A set, not a scan of the earlier names: thousands of devices must not take quadratic time.
+        let mut names = std::collections::HashSet::with_capacity(self.devices.len());
         for (i, d) in self.devices.iter().enumerate() {
             if d.name.trim().is_empty() {
                 return Err(SessionError::Field {
@@ -387,7 +389,7 @@ impl CaptureSession {
                     message: "must not be empty".into(),
                 });
             }
-            if self.devices[..i].iter().any(|e| e.name == d.name) {
+            if !names.insert(d.name.as_str()) {
                 return Err(SessionError::Field {
                     field: format!("devices[{i}].name"),
                     message: format!("duplicate device name {:?}", d.name),

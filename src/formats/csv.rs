@@ -102,6 +102,7 @@ use crate::core::session::{
     AccelerationFrame, CaptureSession, Device, Frame, Orientation, SESSION_FORMAT_VERSION,
     SegmentLengths,
 };
+use std::collections::{HashMap, HashSet};
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -309,6 +310,8 @@ struct Meta {
     segment_lengths: Option<SegmentLengths>,
     initial_heading: Option<f64>,
     devices: Vec<Device>,
+    /// Index of each device by name (lookups stay linear in the number of lines and columns).
+    device_index: HashMap<String, usize>,
 }
 
 impl Meta {
@@ -398,7 +401,7 @@ impl Meta {
                 if name.is_empty() {
                     return err("device: the name is empty".into());
                 }
-                if self.devices.iter().any(|d| d.name == name) {
+                if self.device_index.contains_key(name) {
                     return err(format!("device: {name:?} is declared twice"));
                 }
                 let euler = match parts.get(2) {
@@ -408,6 +411,8 @@ impl Meta {
                         Err(e) => return err(format!("device {name:?}: {e}")),
                     },
                 };
+                self.device_index
+                    .insert(name.to_string(), self.devices.len());
                 self.devices.push(Device {
                     name: name.to_string(),
                     segment: parts[1].to_string(),
@@ -472,7 +477,7 @@ fn read_segment_lengths(line: usize, value: &str) -> Result<SegmentLengths, Form
 }
 
 /// What a column holds.
-#[derive(Clone, Copy, PartialEq)]
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
 enum Col {
     T,
     Position(usize),
@@ -532,9 +537,12 @@ fn read_header(
 ) -> Result<(Vec<String>, Layout), FormatError> {
     let names: Vec<String> = header.split(',').map(|c| c.trim().to_string()).collect();
     let mut cols = Vec::with_capacity(names.len());
-    for (j, name) in names.iter().enumerate() {
+    // Sets and maps rather than scans: a header of many thousand columns must not take
+    // quadratic time.
+    let mut seen: HashSet<&str> = HashSet::with_capacity(names.len());
+    for name in &names {
         let err = |message: String| Err(csv_error(line, None, Some(name), message));
-        if names[..j].contains(name) {
+        if !seen.insert(name.as_str()) {
             return err(format!("repeated column {name:?}"));
         }
         let col = if name == "t" {
@@ -557,9 +565,11 @@ fn read_header(
                      <device>.qw/qx/qy/qz or <device>.e1/e2/e3"
                 ));
             };
-            let d = match meta.devices.iter().position(|d| d.name == dev) {
-                Some(d) => d,
+            let d = match meta.device_index.get(dev) {
+                Some(&d) => d,
                 None if !meta.present => {
+                    meta.device_index
+                        .insert(dev.to_string(), meta.devices.len());
                     meta.devices.push(Device {
                         name: dev.to_string(),
                         segment: dev.to_string(),
@@ -589,7 +599,9 @@ fn read_header(
             "no devices: declare each with a `# device:` line and give its orientation columns",
         ));
     }
-    let find = |c: Col| cols.iter().position(|x| *x == c);
+    // Column names are unique, so each column kind is at one position.
+    let position: HashMap<Col, usize> = cols.iter().enumerate().map(|(j, c)| (*c, j)).collect();
+    let find = |c: Col| position.get(&c).copied();
     let Some(t) = find(Col::T) else {
         return Err(csv_error(line, None, Some("t"), "missing column t (time)"));
     };
