@@ -1,14 +1,4 @@
-//! BVH reader on arbitrary text, then the virtual sensors on what it accepts.
+//! BVH reader on arbitrary text, then the virtual sensors (see `posetrack_fuzz::bvh`).
 #![no_main]
 
-use libfuzzer_sys::fuzz_target;
-use posetrack::formats::bvh::{BvhOptions, parse_bvh};
-
-fuzz_target!(|data: &[u8]| {
-    let Some(text) = posetrack_fuzz::text(data) else {
-        return;
-    };
-    if let Ok(m) = parse_bvh(text, &BvhOptions::default()) {
-        posetrack_fuzz::check_motion(&m);
-    }
-});
+libfuzzer_sys::fuzz_target!(|data: &[u8]| posetrack_fuzz::bvh(data));

@@ -1,14 +1,4 @@
-//! The session JSON reader on arbitrary text, then the session checks on what it accepts.
+//! The session JSON reader (see `posetrack_fuzz::session_json`).
 #![no_main]
 
-use libfuzzer_sys::fuzz_target;
-use posetrack::formats::json::session_from_json;
-
-fuzz_target!(|data: &[u8]| {
-    let Some(text) = posetrack_fuzz::text(data) else {
-        return;
-    };
-    if let Ok(s) = session_from_json(text) {
-        posetrack_fuzz::check_session(&s);
-    }
-});
+libfuzzer_sys::fuzz_target!(|data: &[u8]| posetrack_fuzz::session_json(data));
