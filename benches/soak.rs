@@ -151,7 +151,8 @@ fn parse_args() -> Result<Config, String> {
         }
     }
     c.kill_at_s = kill.unwrap_or(Some(c.duration_s / 2.0));
-    if c.gateways == 0 || c.batch == 0 || !(c.rate_hz > 0.0) || !(c.duration_s > 0.0) {
+    let positive = |v: f64| v > 0.0; // false for NaN too
+    if c.gateways == 0 || c.batch == 0 || !positive(c.rate_hz) || !positive(c.duration_s) {
         return Err("--gateways, --batch, --rate-hz and --duration-s must be positive".into());
     }
     if let Some(k) = c.kill_at_s
@@ -269,6 +270,8 @@ fn raise_nofile() -> (u64, u64) {
         };
         libc::setrlimit(libc::RLIMIT_NOFILE, &want);
         libc::getrlimit(libc::RLIMIT_NOFILE, &mut r);
+        // rlim_t is u64 on Linux x86_64, not everywhere.
+        #[allow(clippy::unnecessary_cast)]
         (r.rlim_cur as u64, r.rlim_max as u64)
     }
 }
@@ -1531,11 +1534,13 @@ async fn verify(db: &Path, gws: &[Gw], trial: &Trial) -> Result<Verify, String> 
     let mut conn = sqlx::sqlite::SqliteConnection::connect_with(&opts)
         .await
         .map_err(|e| format!("{}: {e}", db.display()))?;
-    let mut v = Verify::default();
-    v.rows_in_db = sqlx::query_scalar("SELECT COUNT(*) FROM estimates")
-        .fetch_one(&mut conn)
-        .await
-        .map_err(|e| e.to_string())?;
+    let mut v = Verify {
+        rows_in_db: sqlx::query_scalar("SELECT COUNT(*) FROM estimates")
+            .fetch_one(&mut conn)
+            .await
+            .map_err(|e| e.to_string())?,
+        ..Verify::default()
+    };
     v.streams_in_db = sqlx::query_scalar("SELECT COUNT(*) FROM streams")
         .fetch_one(&mut conn)
         .await

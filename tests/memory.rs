@@ -58,14 +58,14 @@ async fn peak_of<T>(f: impl std::future::Future<Output = T>) -> (T, usize) {
 const MB: usize = 1 << 20;
 
 /// One measurement at a time: the counter is the whole process's.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 /// `GET .../track` thins in the database: with 300,000 stored estimates and `max_points=1000`
 /// the request's peak stays under 4 MB (loading every estimate first, as before, took about
 /// 300,000 x 150 bytes = 45 MB), and the answer is the thinned history with the right total.
 #[tokio::test(flavor = "current_thread")]
 async fn a_track_request_takes_memory_by_max_points_not_by_history() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = ONE_AT_A_TIME.lock().await;
     let mut s = TestServer::start("mem-track").await;
     let (_, subj) = s
         .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
@@ -118,7 +118,7 @@ async fn a_track_request_takes_memory_by_max_points_not_by_history() {
 /// BENCHMARKS.md.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_big_upload_takes_a_small_multiple_of_its_size() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = ONE_AT_A_TIME.lock().await;
     let mut s = TestServer::start("mem-upload").await;
     let (_, subj) = s
         .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))

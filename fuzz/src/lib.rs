@@ -64,8 +64,11 @@ use posetrack::service::messages::{
 };
 use std::sync::LazyLock;
 
+/// A target: its name (the `[[bin]]` of fuzz/Cargo.toml) and its function.
+pub type Target = (&'static str, fn(&[u8]));
+
 /// Every target by name, in the order of fuzz/Cargo.toml.
-pub const TARGETS: [(&str, fn(&[u8])); 8] = [
+pub const TARGETS: [Target; 8] = [
     ("bvh", bvh),
     ("asf", asf),
     ("amc", amc),
@@ -181,7 +184,10 @@ pub fn gateway_message(data: &[u8]) {
                 heading: s.heading,
             })
         {
-            assert!(e.position.iter().all(|v| v.is_finite()), "a finite estimate");
+            assert!(
+                e.position.iter().all(|v| v.is_finite()),
+                "a finite estimate"
+            );
             assert!(e.heading.is_finite(), "a finite heading");
         }
     }

@@ -9,6 +9,7 @@
 //! - [`ApiQuery`]: the query string, with the offending parameter named.
 
 use super::error::ApiError;
+use crate::service::messages::path_and_message;
 use axum::extract::{FromRequest, FromRequestParts, Request};
 use axum::http::StatusCode;
 use axum::http::request::Parts;
@@ -61,25 +62,14 @@ pub fn parse_json_object<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiErro
         ));
     }
     serde_path_to_error::deserialize(v).map_err(|e| {
-        let path = e.path().to_string();
-        let inner = e.into_inner().to_string();
-        // serde names unknown and missing fields in the message, not the path.
-        let field = if path == "." {
-            quoted_field(&inner).unwrap_or("body").to_string()
+        let (field, inner) = path_and_message(e);
+        let field = if field.is_empty() {
+            "body".into()
         } else {
-            path
+            field
         };
         ApiError::invalid(field, format!("request body: {inner}"))
     })
-}
-
-/// The field serde names in "unknown field `x`" or "missing field `x`".
-fn quoted_field(msg: &str) -> Option<&str> {
-    if msg.contains("field `") {
-        msg.split('`').nth(1)
-    } else {
-        None
-    }
 }
 
 /// A JSON object body parsed into `T`, with its bytes (an idempotency fingerprint).
@@ -184,12 +174,11 @@ impl<T: DeserializeOwned, S: Send + Sync> FromRequestParts<S> for ApiQuery<T> {
 pub fn parse_query<T: DeserializeOwned>(q: &str) -> Result<T, ApiError> {
     let de = serde_urlencoded::Deserializer::new(form_urlencoded::parse(q.as_bytes()));
     serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
-        let inner = e.into_inner().to_string();
-        let field = if path == "." {
-            quoted_field(&inner).unwrap_or("query").to_string()
+        let (field, inner) = path_and_message(e);
+        let field = if field.is_empty() {
+            "query".into()
         } else {
-            path
+            field
         };
         ApiError::invalid(field.clone(), format!("query parameter {field}: {inner}"))
     })

@@ -192,8 +192,10 @@ impl<'de> Deserialize<'de> for SampleItem {
 }
 
 /// The field path and message of a serde error (unknown and missing fields are named in the
-/// message, not the path).
-pub fn path_and_message(e: serde_path_to_error::Error<serde_json::Error>) -> (String, String) {
+/// message, not the path); the path is empty when there is none.
+pub fn path_and_message<E: std::fmt::Display>(
+    e: serde_path_to_error::Error<E>,
+) -> (String, String) {
     let path = e.path().to_string();
     let inner = e.into_inner().to_string();
     let field = if path == "." {
