@@ -36,6 +36,15 @@ async fn trained_subject(s: &TestServer, trials: &[&str]) -> i64 {
     sid
 }
 
+/// An S16 trial through `mems` virtual sensors, seed 0 (as the uploads make it).
+fn mems_trial(name: &str) -> posetrack::core::session::CaptureSession {
+    load_session(
+        &data_file(&format!("{S16}/{name}.bvh")),
+        &LoadOptions::with_noise(NoisePreset::Mems, 0),
+    )
+    .unwrap()
+}
+
 /// Uploads one file as a multipart `file` part; returns (status, body).
 async fn upload_file(s: &TestServer, sid: i64, name: &str, bytes: Vec<u8>) -> (u16, Value) {
     let form = reqwest::multipart::Form::new().part(
@@ -135,11 +144,7 @@ async fn a_panic_in_a_handler_is_a_500_and_the_server_goes_on() {
 async fn a_position_whose_arithmetic_overflows_is_refused_naming_the_field() {
     let mut s = TestServer::start("overflow").await;
     let sid = subject(&s, "S").await;
-    let trial = load_session(
-        &data_file(&format!("{S16}/16_11.bvh")),
-        &LoadOptions::with_noise(NoisePreset::Mems, 0),
-    )
-    .unwrap();
+    let trial = mems_trial("16_11");
     let mut v: Value =
         serde_json::from_str(&posetrack::formats::json::session_to_json(&trial)).unwrap();
     v["frames"][0]["position"][0] = json!(1e308);
@@ -437,11 +442,7 @@ async fn acknowledged_estimates_survive_kill_9_and_a_seq_never_names_two_estimat
         assert_ne!(j["status"], json!("failed"), "{j}");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    let trial = load_session(
-        &data_file(&format!("{S16}/16_12.bvh")),
-        &LoadOptions::with_noise(NoisePreset::Mems, 0),
-    )
-    .unwrap();
+    let trial = mems_trial("16_12");
     let samples: Vec<Value> = trial.frames.iter().map(sample_json).collect();
     let mut gw = ws_to(&srv.addr, "/api/v1/ws/gateway", &admin).await;
     send(&mut gw, &json!({"type": "open", "subject_id": sid})).await;
@@ -638,11 +639,7 @@ async fn a_retried_upload_with_its_key_is_stored_once() {
 async fn names_are_validated_and_downloads_encode_them() {
     let mut s = TestServer::start("names").await;
     let sid = subject(&s, "S").await;
-    let trial = load_session(
-        &data_file(&format!("{S16}/16_11.bvh")),
-        &LoadOptions::with_noise(NoisePreset::Mems, 0),
-    )
-    .unwrap();
+    let trial = mems_trial("16_11");
     let mut v: Value =
         serde_json::from_str(&posetrack::formats::json::session_to_json(&trial)).unwrap();
     v["name"] = json!("walk\r\nSet-Cookie: x=1");
@@ -1019,11 +1016,7 @@ async fn a_failed_first_start_does_not_lock_the_operator_out() {
 async fn metrics_are_scraped_and_parsed() {
     let mut s = TestServer::start("metrics").await;
     let sid = trained_subject(&s, &["16_11", "16_13"]).await;
-    let trial = load_session(
-        &data_file(&format!("{S16}/16_12.bvh")),
-        &LoadOptions::with_noise(NoisePreset::Mems, 0),
-    )
-    .unwrap();
+    let trial = mems_trial("16_12");
     let mut gw = s.ws("/api/v1/ws/gateway", &s.admin).await;
     send(&mut gw, &json!({"type": "open", "subject_id": sid})).await;
     recv(&mut gw).await;

@@ -56,18 +56,6 @@ impl ApiError {
             ..ApiError::new(StatusCode::BAD_REQUEST, "invalid", message)
         }
     }
-    /// 400 naming the field and the frame.
-    pub fn invalid_frame(
-        field: impl Into<String>,
-        frame_index: Option<usize>,
-        message: impl Into<String>,
-    ) -> ApiError {
-        let mut e = ApiError::invalid(field, message);
-        if let Some(i) = frame_index {
-            e.details["frame_index"] = i.into();
-        }
-        e
-    }
     pub fn unauthorized(message: impl Into<String>) -> ApiError {
         ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", message)
     }

@@ -429,13 +429,6 @@ impl Store {
 
     // ----- tokens -----
 
-    /// Number of tokens.
-    pub async fn token_count(&self) -> Result<i64> {
-        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM tokens")
-            .fetch_one(&self.pool)
-            .await?)
-    }
-
     /// Stores a token's hash with its role and subjects; returns its id. Subjects must exist.
     pub async fn insert_token(
         &self,
@@ -445,31 +438,16 @@ impl Store {
         label: Option<&str>,
         idem: Option<&IdemClaim>,
     ) -> Result<i64> {
-        self.insert_token_with(hash, role, subjects, label, idem, false)
-            .await
-    }
-
-    async fn insert_token_with(
-        &self,
-        hash: &str,
-        role: Role,
-        subjects: &[i64],
-        label: Option<&str>,
-        idem: Option<&IdemClaim>,
-        unshown: bool,
-    ) -> Result<i64> {
         let mut tx = self.write_tx().await?;
-        let id = sqlx::query(
-            "INSERT INTO tokens (hash, role, label, created_at, unshown) VALUES (?, ?, ?, ?, ?)",
-        )
-        .bind(hash)
-        .bind(role.as_str())
-        .bind(label)
-        .bind(now_ms())
-        .bind(unshown as i64)
-        .execute(&mut *tx)
-        .await?
-        .last_insert_rowid();
+        let id =
+            sqlx::query("INSERT INTO tokens (hash, role, label, created_at) VALUES (?, ?, ?, ?)")
+                .bind(hash)
+                .bind(role.as_str())
+                .bind(label)
+                .bind(now_ms())
+                .execute(&mut *tx)
+                .await?
+                .last_insert_rowid();
         for s in subjects {
             let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM subjects WHERE id = ?")
                 .bind(s)
