@@ -39,6 +39,7 @@ async fn run() {
         bind: "127.0.0.1:0".into(),
         static_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),
         metrics_token: None,
+        shed_after_ms: posetrack::service::DEFAULT_SHED_AFTER_MS,
     })
     .await
     .unwrap();

@@ -450,7 +450,7 @@ async fn acknowledged_estimates_survive_kill_9_and_a_seq_never_names_two_estimat
     let stream_id = opened["stream_id"].as_str().unwrap().to_string();
     assert_eq!(opened["durable_seq"], json!(-1));
     // Stream fast without waiting, then read every answer; kill -9 right after.
-    let first_part = 150.min(samples.len() - 50);
+    let first_part = 150.min(samples.len() - 55);
     let mut received: std::collections::BTreeMap<i64, Value> = Default::default();
     let mut durable = -1i64;
     for smp in &samples[..first_part] {
@@ -461,6 +461,17 @@ async fn acknowledged_estimates_survive_kill_9_and_a_seq_never_names_two_estimat
         durable = durable.max(e["durable_seq"].as_i64().unwrap());
         received.insert(e["seq"].as_i64().unwrap(), e);
     }
+    // The writer stores every 250 ms: after a pause, the next answers tell a durable seq, and
+    // the kill lands with some estimates durable (resumed from the checkpoint) and some not
+    // (replayed).
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    for smp in &samples[first_part..first_part + 5] {
+        send(&mut gw, smp).await;
+        let e = recv(&mut gw).await;
+        durable = durable.max(e["durable_seq"].as_i64().unwrap());
+        received.insert(e["seq"].as_i64().unwrap(), e);
+    }
+    assert!(durable >= 0, "nothing durable after 400 ms");
     srv.child.start_kill().unwrap();
     srv.child.wait().await.unwrap();
     drop(gw);
@@ -1144,6 +1155,16 @@ fn the_typed_messages_and_the_committed_schema_agree() {
             sample_index: Some(1),
         }),
         GatewayOut::Error(ErrorMsg::bad_message("m", "")),
+        GatewayOut::Shed {
+            samples: 10,
+            reason: ShedReason::Late,
+            message: ShedReason::Late.message(),
+        },
+        GatewayOut::Shed {
+            samples: 1,
+            reason: ShedReason::Storage,
+            message: ShedReason::Storage.message(),
+        },
         GatewayOut::Closed {
             stream_id: "ab".into(),
             estimates: 9,
@@ -1194,7 +1215,7 @@ fn the_typed_messages_and_the_committed_schema_agree() {
     let doc = common::schema::document();
     let count = |dir: &str| doc["properties"][dir]["oneOf"].as_array().unwrap().len();
     assert_eq!(count("gateway_to_service"), GatewayIn::TYPES.len());
-    assert_eq!(count("service_to_gateway"), 5);
+    assert_eq!(count("service_to_gateway"), 6);
     assert_eq!(count("operator_to_service"), 1);
     assert_eq!(count("service_to_operator"), 4);
 }

@@ -7,7 +7,7 @@ mod common;
 
 use common::data_file;
 use common::server::TestServer;
-use posetrack::storage::{EstimateRow, Store};
+use posetrack::storage::{BlockCutter, BlockWrite, Packed, Store};
 use serde_json::{Value, json};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -73,25 +73,41 @@ async fn a_track_request_takes_memory_by_max_points_not_by_history() {
     let sid = subj["id"].as_i64().unwrap();
     let store = Store::open(&s.db).await.unwrap();
     let stream = "f".repeat(32);
-    store.insert_stream(&stream, sid, 1, "{}").await.unwrap();
+    let num = store.insert_stream(&stream, sid, 1, "{}").await.unwrap();
     const N: usize = 300_000;
-    for chunk in (0..N).collect::<Vec<_>>().chunks(20_000) {
-        let rows: Vec<EstimateRow> = chunk
-            .iter()
-            .map(|&i| EstimateRow {
-                stream_id: stream.clone(),
-                seq: i as i64,
-                subject_id: sid,
-                t: i as f64 * 0.01,
-                x: i as f64,
-                y: 0.0,
-                z: 1.0,
-                heading: 0.0,
-                cluster: Some(1),
-                gap: false,
-            })
-            .collect();
-        store.insert_estimates(&rows, &[]).await.unwrap();
+    // Blocks as the writer cuts them (25 estimates: 100 Hz for its 250 ms).
+    let mut cut = BlockCutter::new(num, sid);
+    for i in 0..N {
+        let p = Packed {
+            t: i as f64 * 0.01,
+            x: i as f64,
+            y: 0.0,
+            z: 1.0,
+            heading: 0.0,
+            cluster: Some(1),
+            gap: false,
+        };
+        cut.push(i as i64, p);
+    }
+    let blocks: Vec<BlockWrite> = cut
+        .finish()
+        .into_iter()
+        .flat_map(|b| {
+            let (first, stream, subject) = (b.first_seq, b.stream, b.subject_id);
+            b.estimates
+                .chunks(25)
+                .enumerate()
+                .map(|(k, c)| BlockWrite {
+                    stream,
+                    subject_id: subject,
+                    first_seq: first + 25 * k as i64,
+                    estimates: c.to_vec(),
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    for chunk in blocks.chunks(1000) {
+        store.insert_estimates(chunk, &[]).await.unwrap();
     }
     store.close().await;
     let path = format!("/api/v1/subjects/{sid}/track?max_points=1000");

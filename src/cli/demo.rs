@@ -205,6 +205,7 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
         bind: a.bind.clone(),
         static_dir: a.static_dir.clone().unwrap_or_else(default_static_dir),
         metrics_token: None,
+        shed_after_ms: crate::service::DEFAULT_SHED_AFTER_MS,
     };
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()

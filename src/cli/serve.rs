@@ -20,6 +20,10 @@ pub struct ServeArgs {
     /// A bearer secret that may read `/metrics` besides admin tokens (for a Prometheus scraper).
     #[arg(long, env = "POSETRACK_METRICS_TOKEN", hide_env_values = true)]
     pub metrics_token: Option<String>,
+    /// Shed (refuse with a `shed` message) gateway samples that reach the service more than this
+    /// many milliseconds later than the stream's samples usually do: the service is behind.
+    #[arg(long, env = "POSETRACK_SHED_AFTER_MS", default_value_t = crate::service::DEFAULT_SHED_AFTER_MS)]
+    pub shed_after_ms: u64,
 }
 
 /// `posetrack token ...`.
@@ -69,6 +73,7 @@ pub fn serve(a: ServeArgs) -> Result<(), Box<dyn std::error::Error>> {
         bind: a.bind,
         static_dir: a.static_dir.unwrap_or_else(default_static_dir),
         metrics_token: a.metrics_token,
+        shed_after_ms: a.shed_after_ms,
     };
     runtime()?.block_on(crate::http::serve(cfg))?;
     Ok(())

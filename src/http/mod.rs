@@ -271,6 +271,9 @@ pub struct ServerConfig {
     pub static_dir: PathBuf,
     /// A bearer secret that may read `/metrics` (for a Prometheus scraper), besides admin tokens.
     pub metrics_token: Option<String>,
+    /// Shed a gateway message whose samples are later than the stream's usual by more than
+    /// this many milliseconds.
+    pub shed_after_ms: u64,
 }
 
 impl ServerConfig {
@@ -281,6 +284,7 @@ impl ServerConfig {
             bind: bind.into(),
             static_dir: default_static_dir(),
             metrics_token: None,
+            shed_after_ms: crate::service::DEFAULT_SHED_AFTER_MS,
         }
     }
 }
@@ -367,6 +371,7 @@ impl Server {
         let (stop, stop_rx) = tokio::sync::watch::channel(false);
         let mut app_state = AppState::new(store.clone(), hub, jobs_q, stop_rx.clone(), metrics);
         app_state.metrics_token = cfg.metrics_token.as_deref().map(crate::service::token_hash);
+        app_state.shed_after_s = cfg.shed_after_ms as f64 / 1000.0;
         let state = Arc::new(app_state);
         for j in store.unfinished_jobs().await? {
             store

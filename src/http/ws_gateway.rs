@@ -6,11 +6,12 @@
 use super::auth::Auth;
 use super::error::{ApiResult, ErrorBody};
 use crate::service::AppState;
-use crate::service::gateway::{self, Attached, OpenParams};
+use crate::service::gateway::{self, Attached, OpenParams, Outcome};
 use crate::service::messages::{
     GatewayIn, GatewayOut, Incoming, MAX_GATEWAY_MESSAGE_BYTES, SampleItem, close, parse_gateway,
     to_text,
 };
+use crate::service::metrics::ShedLabels;
 use crate::storage::{Role, TokenInfo};
 use axum::extract::State;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
@@ -209,8 +210,28 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
                 break;
             }
         };
-        let mut stepped = match stream.step(samples, batch) {
-            Ok(s) => s,
+        let at = state.hub.now_s();
+        let mut stepped = match stream.step(state, samples, batch, at) {
+            Ok(Outcome::Stepped(s)) => s,
+            Ok(Outcome::Shed { samples, reason }) => {
+                state
+                    .metrics
+                    .shed_samples
+                    .get_or_create(&ShedLabels {
+                        reason: reason.as_str().into(),
+                    })
+                    .inc_by(samples as u64);
+                state.hub.note_shed();
+                let shed = GatewayOut::Shed {
+                    samples,
+                    reason,
+                    message: reason.message(),
+                };
+                if !send(socket, to_text(&shed)).await {
+                    break;
+                }
+                continue;
+            }
             Err(e) => {
                 close_with(socket, e.close_code(), e.reason()).await;
                 break;
@@ -222,7 +243,7 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
         }
         let n = stepped.positions.len() as u64;
         let durable = stream.durable_seq();
-        if let Some(reply) = stepped.publish(state, batch, durable).await {
+        if let Some(reply) = stepped.publish(state, batch, durable) {
             ok &= send(socket, to_text(&reply)).await;
         }
         state.metrics.samples.inc_by(n);

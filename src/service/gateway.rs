@@ -10,8 +10,10 @@
 //! different estimates.
 
 use super::AppState;
-use super::live::{Checkpoint, Position, StreamCore};
-use super::messages::{ErrorMsg, EstimateMsg, GatewayOut, SampleItem, SampleMsg, close};
+use super::live::{Position, StreamCore, Unit, WriterPermit};
+use super::messages::{
+    ErrorMsg, EstimateMsg, GatewayOut, SampleItem, SampleMsg, ShedReason, close,
+};
 use crate::core::model::TranslationModel;
 use crate::core::tracker::{Sample, Tracker, TrackerConfig, TrackerState};
 use crate::storage::{Role, TokenInfo};
@@ -32,6 +34,9 @@ pub enum StreamError {
     Conflict(String),
     #[error("{0}")]
     Gone(String),
+    /// The service is shedding load; try again later (or elsewhere).
+    #[error("{0}")]
+    Overloaded(String),
     /// Logged; the gateway is told only that the service failed.
     #[error("{0}")]
     Internal(String),
@@ -46,6 +51,7 @@ impl StreamError {
             StreamError::NotFound(_) => close::NOT_FOUND,
             StreamError::Conflict(_) => close::CONFLICT,
             StreamError::Gone(_) => close::GONE,
+            StreamError::Overloaded(_) => close::TRY_AGAIN_LATER,
             StreamError::Internal(_) => close::INTERNAL,
         }
     }
@@ -158,6 +164,14 @@ pub async fn open(
             "open: initial_heading must be finite".into(),
         ));
     }
+    // New streams wait while existing ones are being shed: they keep what capacity there is.
+    if state.hub.shed_within(REFUSE_OPENS_AFTER_SHED) {
+        state.metrics.opens_refused.inc();
+        return Err(StreamError::Overloaded(
+            "the service is at capacity (samples were shed in the last seconds); try again later"
+                .into(),
+        ));
+    }
     let subject = match state.store.subject(subject_id).await {
         Ok(s) => s,
         Err(crate::storage::StoreError::NotFound { .. }) => {
@@ -179,13 +193,14 @@ pub async fn open(
     let tracker = tracker_for(&model, &params, None)?;
     let id = super::new_stream_id();
     let initial = serde_json::to_string(&params).map_err(internal)?;
-    state
+    let num = state
         .store
         .insert_stream(&id, subject_id, version, &initial)
         .await
         .map_err(internal)?;
     let core = StreamCore {
         id,
+        num,
         subject_id,
         model_version: version,
         model,
@@ -194,6 +209,7 @@ pub async fn open(
         last: None,
         owner: generation,
         durable: Arc::new(AtomicI64::new(-1)),
+        clock: None,
     };
     let msg = opened(&core, false);
     Ok(Attached {
@@ -219,6 +235,8 @@ pub async fn resume(
                 ));
             }
             core.owner = generation;
+            // A new connection has its own path and buffers: lateness starts afresh.
+            core.clock = None;
             opened(&core, true)
         };
         return Ok(Attached {
@@ -275,6 +293,7 @@ pub async fn resume(
     };
     let core = StreamCore {
         id: row.id.clone(),
+        num: row.num,
         subject_id: row.subject_id,
         model_version: row.model_version,
         model,
@@ -286,6 +305,7 @@ pub async fn resume(
             .map(|l| Position::from_row(l, row.model_version)),
         owner: generation,
         durable: Arc::new(AtomicI64::new(durable_seq)),
+        clock: None,
     };
     let msg = opened(&core, true);
     Ok(Attached {
@@ -295,23 +315,71 @@ pub async fn resume(
     })
 }
 
+/// How long new streams are refused after a sample was shed.
+pub const REFUSE_OPENS_AFTER_SHED: std::time::Duration = std::time::Duration::from_secs(5);
+
 /// The outcome of one gateway message's samples.
-pub struct Stepped {
+pub enum Outcome<'a> {
+    Stepped(Stepped<'a>),
+    /// Refused whole: none of its samples got a seq.
+    Shed {
+        samples: usize,
+        reason: ShedReason,
+    },
+}
+
+/// Stepped samples, to publish.
+pub struct Stepped<'a> {
     pub positions: Vec<Position>,
     pub errors: Vec<ErrorMsg>,
-    checkpoint: Option<Checkpoint>,
+    unit: Option<(WriterPermit<'a>, Unit)>,
 }
 
 impl Attached {
-    /// Steps samples through the tracker (`batch`: they came in a `samples` message, so errors
-    /// name the sample index). A newer connection owning the stream is a conflict.
-    pub fn step(&self, samples: Vec<SampleItem>, batch: bool) -> Result<Stepped, StreamError> {
+    /// Steps one message's samples through the tracker (`batch`: they came in a `samples`
+    /// message, so errors name the sample index), unless the message is shed: while the service
+    /// is behind (many streams' messages late), a message whose oldest sample arrived more than
+    /// `state.shed_after_s` later than the stream's samples usually do; or when the writer's
+    /// queue is full. `arrived` is
+    /// the hub clock when the message was read. A newer connection owning the stream is a
+    /// conflict.
+    pub fn step<'a>(
+        &self,
+        state: &'a AppState,
+        samples: Vec<SampleItem>,
+        batch: bool,
+        arrived: f64,
+    ) -> Result<Outcome<'a>, StreamError> {
         let mut core = self.stream.lock().expect("stream lock");
         if core.owner != self.generation {
             return Err(StreamError::Conflict(
                 "a newer connection resumed this stream".into(),
             ));
         }
+        let oldest = samples.iter().find_map(|s| match s {
+            SampleItem::Ok(s) if s.t.is_finite() => Some(s.t),
+            _ => None,
+        });
+        let late = oldest.is_some_and(|t| core.lateness(arrived, t) > state.shed_after_s);
+        if state.hub.note_message(late) && late {
+            return Ok(Outcome::Shed {
+                samples: samples.len(),
+                reason: ShedReason::Late,
+            });
+        }
+        // A place in the writer's queue, unless there is nothing to step (all samples bad).
+        let permit = match oldest {
+            None => None,
+            Some(_) => match state.hub.reserve() {
+                Some(p) => Some(p),
+                None => {
+                    return Ok(Outcome::Shed {
+                        samples: samples.len(),
+                        reason: ShedReason::Storage,
+                    });
+                }
+            },
+        };
         let mut positions = Vec::with_capacity(samples.len());
         let mut errors = Vec::new();
         for (i, item) in samples.into_iter().enumerate() {
@@ -342,20 +410,25 @@ impl Attached {
                 }),
             }
         }
-        let checkpoint = match positions.last() {
-            Some(p) => Some(Checkpoint {
-                stream_id: core.id.clone(),
-                seq: p.seq,
-                state: serde_json::to_string(&core.tracker.state()).map_err(internal)?,
-                durable: core.durable.clone(),
-            }),
-            None => None,
+        let unit = match (permit, positions.first()) {
+            (Some(permit), Some(first)) => Some((
+                permit,
+                Unit {
+                    stream: core.num,
+                    subject_id: core.subject_id,
+                    first_seq: first.seq,
+                    estimates: positions.iter().map(Position::packed).collect(),
+                    state: core.tracker.state(),
+                    durable: core.durable.clone(),
+                },
+            )),
+            _ => None,
         };
-        Ok(Stepped {
+        Ok(Outcome::Stepped(Stepped {
             positions,
             errors,
-            checkpoint,
-        })
+            unit,
+        }))
     }
 
     /// The newest durable seq of the stream.
@@ -382,18 +455,13 @@ impl Attached {
     }
 }
 
-impl Stepped {
+impl Stepped<'_> {
     /// Publishes the positions (latest map, operators, writer) and returns the gateway's reply:
     /// `estimate` for a single sample, `estimates` for a batch, nothing for a single bad sample.
-    pub async fn publish(
-        self,
-        state: &AppState,
-        batch: bool,
-        durable_seq: i64,
-    ) -> Option<GatewayOut> {
+    pub fn publish(self, state: &AppState, batch: bool, durable_seq: i64) -> Option<GatewayOut> {
         let msgs: Vec<EstimateMsg> = self.positions.iter().map(EstimateMsg::from).collect();
-        if let Some(c) = self.checkpoint {
-            state.hub.publish(self.positions, c).await;
+        if let Some((permit, unit)) = self.unit {
+            state.hub.publish(permit, self.positions, unit);
         }
         if batch {
             Some(GatewayOut::Estimates {

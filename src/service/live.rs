@@ -7,8 +7,9 @@
 
 use super::metrics::Metrics;
 use crate::core::model::TranslationModel;
+use crate::core::tracker::TrackerState;
 use crate::core::tracker::{Estimate, Tracker};
-use crate::storage::{CheckpointRow, EstimateRow, Store};
+use crate::storage::{BlockCutter, BlockWrite, CheckpointRow, EstimateRow, Packed, Store};
 use serde::Serialize;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicI64, Ordering};
@@ -19,12 +20,19 @@ use utoipa::ToSchema;
 
 /// Capacity of the operators' broadcast channel, in estimates.
 pub const LIVE_CAPACITY: usize = 4096;
-/// Estimates the writer gathers for one transaction (a unit is never split, so a batch may end
-/// one message's worth above this).
-const WRITE_BATCH: usize = 2048;
 /// Gateway messages queued for the writer at most: with single samples 65,536 estimates, about
-/// half a second of 1000 gateways at 100 Hz, before gateways wait for the database.
-const WRITER_QUEUE: usize = 1 << 16;
+/// 0.65 s of 1000 gateways at 100 Hz. A message that finds the queue full is shed (the gateway
+/// is told), never waits.
+pub const WRITER_QUEUE: usize = 1 << 16;
+/// How long the writer gathers estimates before it stores them: each stream's estimates of
+/// that time become one block (25 at 100 Hz), one row instead of 25, and `durable_seq` lags the
+/// newest answer by about this much plus the commit.
+pub const FLUSH_EVERY: Duration = Duration::from_millis(250);
+/// Pending estimates that make the writer store at once (a burst, e.g. resumed gateways
+/// replaying what they kept).
+const FLUSH_AT: usize = 1 << 16;
+/// How long [`LiveHub::flush`] waits for the writer at most.
+pub const FLUSH_WAIT: Duration = Duration::from_secs(10);
 
 /// A subject's position as the service reports it.
 #[derive(Clone, Debug, PartialEq, Serialize, ToSchema)]
@@ -63,17 +71,15 @@ impl Position {
             gap: r.gap,
         }
     }
-    fn row(&self) -> EstimateRow {
-        EstimateRow {
-            stream_id: self.stream_id.clone(),
-            seq: self.seq,
-            subject_id: self.subject_id,
+    /// The values a block stores.
+    pub fn packed(&self) -> Packed {
+        Packed {
             t: self.t,
             x: self.x,
             y: self.y,
             z: self.z,
             heading: self.heading,
-            cluster: self.cluster.map(i64::from),
+            cluster: self.cluster,
             gap: self.gap,
         }
     }
@@ -84,6 +90,8 @@ impl Position {
 /// connection notices.
 pub struct StreamCore {
     pub id: String,
+    /// The stream's integer key in storage.
+    pub num: i64,
     pub subject_id: i64,
     pub model_version: i64,
     pub model: Arc<TranslationModel>,
@@ -95,9 +103,29 @@ pub struct StreamCore {
     /// The newest seq of this stream that is stored (with its checkpoint); -1 when none is.
     /// Written by the writer after each commit, read for every reply to the gateway.
     pub durable: Arc<AtomicI64>,
+    /// Lateness reference: the smallest `arrival - t` seen (seconds, arrival on the hub's
+    /// clock), allowed to creep up by [`CLOCK_DRIFT`] so a gateway clock running slow is not
+    /// taken for lateness. `None` before the first sample of this attachment.
+    pub clock: Option<(f64, f64)>,
 }
 
+/// Gateway clock drift the lateness reference follows: 1,000 ppm, ten times a typical crystal's
+/// tolerance, so a real backlog (seconds within seconds) is never mistaken for drift.
+pub const CLOCK_DRIFT: f64 = 1e-3;
+
 impl StreamCore {
+    /// How late a sample of time `t` arriving at `now` (hub clock, s) is, against the stream's
+    /// earliest arrivals; updates the reference.
+    pub fn lateness(&mut self, now: f64, t: f64) -> f64 {
+        let offset = now - t;
+        let reference = match self.clock {
+            None => offset,
+            Some((at, min)) => (min + CLOCK_DRIFT * (now - at).max(0.0)).min(offset),
+        };
+        self.clock = Some((now, reference));
+        offset - reference
+    }
+
     /// Turns a tracker estimate into the next position of the stream.
     pub fn position(&mut self, e: &Estimate) -> Position {
         let p = Position {
@@ -119,21 +147,25 @@ impl StreamCore {
     }
 }
 
-/// A checkpoint to write with a unit of estimates.
-pub struct Checkpoint {
-    pub stream_id: String,
-    pub seq: i64,
-    /// JSON of the tracker's state after `seq`.
-    pub state: String,
+/// One gateway message's estimates for the writer, with the tracker's state after the last.
+pub struct Unit {
+    /// The stream's `num`.
+    pub stream: i64,
+    pub subject_id: i64,
+    pub first_seq: i64,
+    pub estimates: Vec<Packed>,
+    pub state: TrackerState,
     pub durable: Arc<AtomicI64>,
 }
 
-enum WriterMsg {
-    /// One gateway message's estimates and the stream's checkpoint after them; a unit is never
-    /// split across transactions, so a stored checkpoint always matches the newest stored seq.
-    Unit(Vec<EstimateRow>, Checkpoint),
+pub enum WriterMsg {
+    Unit(Unit),
     Flush(oneshot::Sender<()>),
 }
+
+/// A reserved place in the writer's queue: taken before a message is stepped, so a message is
+/// either refused whole (shed) or stepped, answered and stored.
+pub struct WriterPermit<'a>(mpsc::Permit<'a, WriterMsg>);
 
 /// The live hub.
 pub struct LiveHub {
@@ -142,7 +174,28 @@ pub struct LiveHub {
     streams: Mutex<HashMap<String, Arc<Mutex<StreamCore>>>>,
     writer: mpsc::Sender<WriterMsg>,
     generation: std::sync::atomic::AtomicU64,
+    /// The hub's clock (lateness, shedding).
+    epoch: std::time::Instant,
+    /// Hub-clock milliseconds of the last shed sample (0: none yet).
+    last_shed_ms: std::sync::atomic::AtomicU64,
+    load: LoadWindow,
 }
+
+/// Whether the service is behind: more than [`BEHIND_SHARE`] of the gateway messages of the last
+/// full second were late. A late message is shed only then, so one gateway's network stall
+/// (its samples arrive late in a burst) never loses that gateway's samples: only the service's
+/// own backlog, which makes every stream late, does.
+struct LoadWindow {
+    start_ms: std::sync::atomic::AtomicU64,
+    msgs: std::sync::atomic::AtomicU64,
+    late: std::sync::atomic::AtomicU64,
+    behind: std::sync::atomic::AtomicBool,
+}
+
+/// See [`LoadWindow`]: a tenth of the messages.
+pub const BEHIND_SHARE: f64 = 0.1;
+/// Messages a second must have before it can count as behind.
+const BEHIND_MIN_MESSAGES: u64 = 100;
 
 impl LiveHub {
     /// Starts the hub and its writer task; `latest` seeds the latest positions (from storage).
@@ -160,6 +213,14 @@ impl LiveHub {
             streams: Mutex::new(HashMap::new()),
             writer,
             generation: std::sync::atomic::AtomicU64::new(1),
+            epoch: std::time::Instant::now(),
+            last_shed_ms: std::sync::atomic::AtomicU64::new(0),
+            load: LoadWindow {
+                start_ms: Default::default(),
+                msgs: Default::default(),
+                late: Default::default(),
+                behind: Default::default(),
+            },
         };
         (Arc::new(hub), handle)
     }
@@ -191,34 +252,76 @@ impl LiveHub {
         self.streams.lock().expect("streams lock").remove(id);
     }
 
-    /// Publishes one gateway message's positions: latest map, operators, and the writer with the
-    /// stream's checkpoint after the last of them. Waits only if the writer's queue (WRITER_QUEUE
-    /// units) is full, never for an operator.
-    pub async fn publish(&self, positions: Vec<Position>, checkpoint: Checkpoint) {
+    /// Seconds on the hub's clock.
+    pub fn now_s(&self) -> f64 {
+        self.epoch.elapsed().as_secs_f64()
+    }
+
+    /// A place in the writer's queue, or `None` when it is full (the message is then shed).
+    pub fn reserve(&self) -> Option<WriterPermit<'_>> {
+        self.writer.try_reserve().ok().map(WriterPermit)
+    }
+
+    /// Counts a gateway message (and whether it was late); returns whether the service is
+    /// behind (see [`LoadWindow`]).
+    pub fn note_message(&self, late: bool) -> bool {
+        let w = &self.load;
+        let now = self.epoch.elapsed().as_millis() as u64;
+        let start = w.start_ms.load(Ordering::Relaxed);
+        if now >= start + 1000
+            && w.start_ms
+                .compare_exchange(start, now, Ordering::Relaxed, Ordering::Relaxed)
+                .is_ok()
+        {
+            let m = w.msgs.swap(0, Ordering::Relaxed);
+            let l = w.late.swap(0, Ordering::Relaxed);
+            let behind = m >= BEHIND_MIN_MESSAGES && l as f64 > BEHIND_SHARE * m as f64;
+            w.behind.store(behind, Ordering::Relaxed);
+        }
+        w.msgs.fetch_add(1, Ordering::Relaxed);
+        if late {
+            w.late.fetch_add(1, Ordering::Relaxed);
+        }
+        w.behind.load(Ordering::Relaxed)
+    }
+
+    /// Records that samples were shed now.
+    pub fn note_shed(&self) {
+        let ms = (self.epoch.elapsed().as_millis() as u64).max(1);
+        self.last_shed_ms.fetch_max(ms, Ordering::Relaxed);
+    }
+
+    /// Whether samples were shed within `window`.
+    pub fn shed_within(&self, window: Duration) -> bool {
+        let last = self.last_shed_ms.load(Ordering::Relaxed);
+        last > 0 && (self.epoch.elapsed().as_millis() as u64) < last + window.as_millis() as u64
+    }
+
+    /// Publishes one gateway message's positions: latest map, operators, and the writer (into
+    /// the place reserved for it). Never waits.
+    pub fn publish(&self, permit: WriterPermit<'_>, positions: Vec<Position>, unit: Unit) {
         let Some(last) = positions.last() else { return };
         self.latest
             .write()
             .expect("latest lock")
             .insert(last.subject_id, last.clone());
-        let rows: Vec<EstimateRow> = positions.iter().map(Position::row).collect();
         for p in positions {
             let _ = self.live.send(Arc::new(p));
         }
-        if self
-            .writer
-            .send(WriterMsg::Unit(rows, checkpoint))
-            .await
-            .is_err()
-        {
-            tracing::error!("estimate writer has stopped; estimates not stored");
-        }
+        permit.0.send(WriterMsg::Unit(unit));
     }
 
     /// Waits until every estimate published before this call is stored.
+    /// Gives up after [`FLUSH_WAIT`] (the database failing), logging it.
     pub async fn flush(&self) {
         let (tx, rx) = oneshot::channel();
-        if self.writer.send(WriterMsg::Flush(tx)).await.is_ok() {
-            let _ = rx.await;
+        let wait = async {
+            if self.writer.send(WriterMsg::Flush(tx)).await.is_ok() {
+                let _ = rx.await;
+            }
+        };
+        if tokio::time::timeout(FLUSH_WAIT, wait).await.is_err() {
+            tracing::warn!("the estimate writer did not flush within {FLUSH_WAIT:?}");
         }
     }
 
@@ -263,63 +366,140 @@ impl LiveHub {
     }
 }
 
+/// Estimates received but not yet stored, per stream.
+struct Pending {
+    cut: BlockCutter,
+    last_seq: i64,
+    state: TrackerState,
+    durable: Arc<AtomicI64>,
+}
+
+/// What one store call writes; kept for a retry when it fails.
+#[derive(Default)]
+struct Batch {
+    blocks: Vec<BlockWrite>,
+    /// Per stream: the newest seq, its checkpoint JSON and the stream's durable counter.
+    checkpoints: HashMap<i64, (i64, String, Arc<AtomicI64>)>,
+}
+
+impl Batch {
+    fn estimates(&self) -> usize {
+        self.blocks.iter().map(|b| b.estimates.len()).sum()
+    }
+}
+
+/// The writer: gathers units per stream for [`FLUSH_EVERY`] (or until [`FLUSH_AT`] estimates
+/// are pending, or someone asks for a flush), then stores each stream's estimates as blocks
+/// with the stream's checkpoint in one transaction, and only then advances the streams'
+/// `durable` counters. A failed store is kept and retried with the next one (its estimates
+/// are never reported durable before they are stored, and nothing after them either).
 async fn run_writer(store: Store, mut rx: mpsc::Receiver<WriterMsg>, metrics: Arc<Metrics>) {
-    let mut batch: Vec<EstimateRow> = Vec::with_capacity(WRITE_BATCH);
-    // The newest checkpoint per stream in the batch.
-    let mut checkpoints: HashMap<String, Checkpoint> = HashMap::new();
-    let mut waiting: Vec<oneshot::Sender<()>> = Vec::new();
-    while let Some(first) = rx.recv().await {
-        let mut next = Some(first);
-        // Take what is queued, up to a batch; give a burst a moment to fill the batch.
-        loop {
-            match next.take() {
-                Some(WriterMsg::Unit(rows, c)) => {
-                    batch.extend(rows);
-                    checkpoints.insert(c.stream_id.clone(), c);
+    let mut pending: HashMap<i64, Pending> = HashMap::new();
+    let mut n_pending = 0usize;
+    let mut tick = tokio::time::interval(FLUSH_EVERY);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut closed = false;
+    while !closed {
+        let mut waiting: Vec<oneshot::Sender<()>> = Vec::new();
+        let flush = tokio::select! {
+            m = rx.recv() => match m {
+                Some(WriterMsg::Unit(u)) => {
+                    n_pending += add(&mut pending, u);
+                    n_pending >= FLUSH_AT
                 }
-                Some(WriterMsg::Flush(tx)) => waiting.push(tx),
-                None => {}
-            }
-            if batch.len() >= WRITE_BATCH {
-                break;
-            }
-            match rx.try_recv() {
-                Ok(m) => next = Some(m),
-                Err(_) if waiting.is_empty() && batch.len() < 64 => {
-                    match tokio::time::timeout(Duration::from_millis(20), rx.recv()).await {
-                        Ok(Some(m)) => next = Some(m),
-                        _ => break,
+                Some(WriterMsg::Flush(tx)) => {
+                    waiting.push(tx);
+                    // Everything queued before the flush request goes into this store.
+                    while let Ok(m) = rx.try_recv() {
+                        match m {
+                            WriterMsg::Unit(u) => n_pending += add(&mut pending, u),
+                            WriterMsg::Flush(tx) => waiting.push(tx),
+                        }
                     }
+                    true
                 }
-                Err(_) => break,
-            }
+                None => {
+                    closed = true;
+                    true
+                }
+            },
+            _ = tick.tick() => !pending.is_empty(),
+        };
+        if !flush {
+            continue;
         }
-        if !batch.is_empty() || !checkpoints.is_empty() {
-            let rows: Vec<CheckpointRow> = checkpoints
-                .values()
-                .map(|c| CheckpointRow {
-                    stream_id: c.stream_id.clone(),
-                    seq: c.seq,
-                    state: c.state.clone(),
-                })
-                .collect();
-            match store.insert_estimates(&batch, &rows).await {
-                Ok(()) => {
-                    metrics.estimates_stored.inc_by(batch.len() as u64);
-                    for c in checkpoints.values() {
-                        c.durable.fetch_max(c.seq, Ordering::Release);
-                    }
-                }
-                // The gateways are never told these are durable, so they keep the samples and
-                // replay them after a reconnect.
-                Err(e) => tracing::error!(error = %e, n = batch.len(), "storing estimates failed"),
-            }
-            batch.clear();
-            checkpoints.clear();
+        let batch = take_batch(&mut pending);
+        n_pending = 0;
+        // A failed store is retried (every second, alone) until it succeeds: its estimates are
+        // never reported durable before they are stored, nor anything after them. Meanwhile the
+        // queue fills and gateways are told their samples are shed, so memory stays bounded.
+        let mut attempt = 0u32;
+        while let Err(e) = store_batch(&store, &batch, &metrics).await {
+            attempt += 1;
+            tracing::error!(error = %e, n = batch.estimates(), attempt, "storing estimates failed; retrying");
+            tokio::time::sleep(Duration::from_secs(1)).await;
         }
         for w in waiting.drain(..) {
             let _ = w.send(());
         }
     }
     tracing::debug!("estimate writer stopped");
+}
+
+/// Everything pending, as blocks and one checkpoint per stream.
+fn take_batch(pending: &mut HashMap<i64, Pending>) -> Batch {
+    let mut batch = Batch::default();
+    for (stream, p) in pending.drain() {
+        match serde_json::to_string(&p.state) {
+            Ok(state) => {
+                batch.blocks.extend(p.cut.finish());
+                batch
+                    .checkpoints
+                    .insert(stream, (p.last_seq, state, p.durable));
+            }
+            // Cannot happen for finite states (the tracker refuses non-finite input); if it
+            // did, the stream's estimates stay undurable and its gateway keeps the samples.
+            Err(e) => tracing::error!(error = %e, stream, "a tracker checkpoint did not serialise"),
+        }
+    }
+    batch
+}
+
+async fn store_batch(
+    store: &Store,
+    batch: &Batch,
+    metrics: &Metrics,
+) -> Result<(), crate::storage::StoreError> {
+    let rows: Vec<CheckpointRow> = batch
+        .checkpoints
+        .iter()
+        .map(|(s, (seq, state, _))| CheckpointRow {
+            stream: *s,
+            seq: *seq,
+            state: state.clone(),
+        })
+        .collect();
+    store.insert_estimates(&batch.blocks, &rows).await?;
+    metrics.estimates_stored.inc_by(batch.estimates() as u64);
+    for (seq, _, durable) in batch.checkpoints.values() {
+        durable.fetch_max(*seq, Ordering::Release);
+    }
+    Ok(())
+}
+
+/// Adds a unit to its stream's pending estimates; returns how many it added.
+fn add(pending: &mut HashMap<i64, Pending>, u: Unit) -> usize {
+    let n = u.estimates.len();
+    let p = pending.entry(u.stream).or_insert_with(|| Pending {
+        cut: BlockCutter::new(u.stream, u.subject_id),
+        last_seq: -1,
+        state: u.state.clone(),
+        durable: u.durable.clone(),
+    });
+    for (i, e) in u.estimates.into_iter().enumerate() {
+        p.cut.push(u.first_seq + i as i64, e);
+    }
+    p.last_seq = u.first_seq + n as i64 - 1;
+    p.state = u.state;
+    n
 }

@@ -33,6 +33,9 @@ pub mod close {
     pub const TOO_BIG: u16 = 1009;
     /// The service failed (the cause is in its log).
     pub const INTERNAL: u16 = 1011;
+    /// The service is at capacity (it shed samples in the last seconds): try again later, or
+    /// another replica. Only `open` is refused so; resumed streams keep their place.
+    pub const TRY_AGAIN_LATER: u16 = 1013;
     /// Protocol violation: first message not `open`/`resume`, a second `open`, an unknown type.
     pub const PROTOCOL: u16 = 4400;
     /// The token may not stream for the subject (or the subject does not exist: a gateway
@@ -89,8 +92,122 @@ pub enum Incoming {
     Unknown(String),
 }
 
+/// The common messages (`sample`, `samples`) parsed straight from the text into a flat struct,
+/// without the intermediate `serde_json::Value` and without serde's buffering of internally
+/// tagged enums (together most of the parse cost at 1000 gateways). A message this does not
+/// take, malformed ones included, goes through the full parser, which gives the same result
+/// for the messages taken here and the precise errors for the rest.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Fast {
+    #[serde(rename = "type")]
+    kind: FastKind,
+    #[serde(default)]
+    t: Field<f64>,
+    #[serde(default)]
+    orientations: Field<Vec<Orientation>>,
+    #[serde(default)]
+    heading: Field<f64>,
+    #[serde(default)]
+    samples: Field<Vec<FastItem>>,
+}
+
+/// A field that may be absent, `null` or a value (an `Option` cannot tell the first two apart,
+/// and the full parser refuses a `null` where a field does not belong).
+enum Field<T> {
+    Absent,
+    Given(Option<T>),
+}
+
+impl<T> Default for Field<T> {
+    fn default() -> Self {
+        Field::Absent
+    }
+}
+
+impl<'de, T: Deserialize<'de>> Deserialize<'de> for Field<T> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        Option::<T>::deserialize(d).map(Field::Given)
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum FastKind {
+    Sample,
+    Samples,
+}
+
+/// A batch element on the fast path: exactly a sample, with an optional `"type":"sample"`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FastItem {
+    #[serde(rename = "type", default)]
+    kind: Option<SampleTag>,
+    t: f64,
+    orientations: Vec<Orientation>,
+    #[serde(default)]
+    heading: Option<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum SampleTag {
+    Sample,
+}
+
+impl Fast {
+    fn message(self) -> Option<GatewayIn> {
+        use Field::{Absent, Given};
+        match (
+            self.kind,
+            self.t,
+            self.orientations,
+            self.heading,
+            self.samples,
+        ) {
+            (FastKind::Sample, Given(Some(t)), Given(Some(orientations)), heading, Absent) => {
+                Some(GatewayIn::Sample(SampleMsg {
+                    t,
+                    orientations,
+                    heading: match heading {
+                        Absent => None,
+                        Given(h) => h,
+                    },
+                }))
+            }
+            (FastKind::Samples, Absent, Absent, Absent, Given(Some(samples))) => {
+                Some(GatewayIn::Samples {
+                    samples: samples
+                        .into_iter()
+                        .map(|i| {
+                            let (Some(SampleTag::Sample) | None) = i.kind;
+                            SampleItem::Ok(SampleMsg {
+                                t: i.t,
+                                orientations: i.orientations,
+                                heading: i.heading,
+                            })
+                        })
+                        .collect(),
+                })
+            }
+            _ => None,
+        }
+    }
+}
+
 /// Parses a gateway's text frame.
 pub fn parse_gateway(text: &str) -> Incoming {
+    if let Ok(m) = serde_json::from_str::<Fast>(text)
+        && let Some(m) = m.message()
+    {
+        return Incoming::Msg(m);
+    }
+    parse_gateway_full(text)
+}
+
+/// The full parser: every message, with the field of any error.
+fn parse_gateway_full(text: &str) -> Incoming {
     let v: serde_json::Value = match serde_json::from_str(text) {
         Ok(v) => v,
         Err(e) => return Incoming::Bad(ErrorMsg::bad_message(format!("not JSON: {e}"), "")),
@@ -266,10 +383,48 @@ pub enum GatewayOut {
         durable_seq: i64,
     },
     Error(ErrorMsg),
+    /// The message's samples were refused under overload and got no seq: the stream goes on
+    /// (the interval is a gap in its track). Counted in `/metrics`.
+    Shed {
+        samples: usize,
+        reason: ShedReason,
+        message: &'static str,
+    },
     Closed {
         stream_id: String,
         estimates: i64,
     },
+}
+
+/// Why samples were shed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShedReason {
+    /// The samples reached the service later than the stream's samples usually do by more than
+    /// the shed limit (`--shed-after-ms`): they waited in buffers because the service is behind.
+    Late,
+    /// The estimate writer's queue was full (the database is behind).
+    Storage,
+}
+
+impl ShedReason {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ShedReason::Late => "late",
+            ShedReason::Storage => "storage",
+        }
+    }
+    /// The text of the `shed` message.
+    pub fn message(self) -> &'static str {
+        match self {
+            ShedReason::Late => {
+                "samples arrived too late (the service is behind); dropped, the stream goes on"
+            }
+            ShedReason::Storage => {
+                "the service cannot store more now; samples dropped, the stream goes on"
+            }
+        }
+    }
 }
 
 /// A malformed sample or message; the stream goes on.
@@ -365,6 +520,62 @@ mod tests {
         assert!(matches!(&samples[2], SampleItem::Bad { field, .. } if field == "gyro"));
         assert!(serde_json::from_str::<GatewayIn>(r#"{"type":"close","x":1}"#).is_err());
         assert!(serde_json::from_str::<GatewayIn>(r#"{"type":"nope"}"#).is_err());
+    }
+
+    /// The fast path takes only what the full parser parses the same way: for each of these
+    /// texts (valid messages in several spellings, and near misses that must fall through to the
+    /// full parser's errors) both give the same result, bit for bit in the numbers.
+    #[test]
+    fn the_fast_parser_agrees_with_the_full_one() {
+        let q = r#"{"quat":[0.7071067811865476,0.0,-0.7071067811865475,1e-300]}"#;
+        let texts = [
+            format!(
+                r#"{{"type":"sample","t":1.5,"orientations":[{q},{{"euler":[0.1,0.2,0.3]}}]}}"#
+            ),
+            format!(
+                r#"{{"t":0.1,"type":"sample","orientations":[{q}],"heading":-3.141592653589793}}"#
+            ),
+            format!(r#"{{"type":"sample","t":2,"orientations":[{q}],"heading":null}}"#),
+            format!(
+                r#"{{"type":"samples","samples":[{{"t":1,"orientations":[{q}]}},{{"type":"sample","t":1.01,"orientations":[{q}],"heading":0.5}}]}}"#
+            ),
+            r#"{"type":"samples","samples":[]}"#.to_string(),
+            // Near misses: the full parser's answer (an error naming the field) must win.
+            format!(r#"{{"type":"sample","orientations":[{q}]}}"#),
+            format!(r#"{{"type":"sample","t":null,"orientations":[{q}]}}"#),
+            format!(r#"{{"type":"sample","t":1,"orientations":[{q}],"gyro":[0,0,0]}}"#),
+            format!(r#"{{"type":"sample","t":1,"orientations":[{q}],"samples":[]}}"#),
+            format!(r#"{{"type":"samples","t":1,"samples":[{{"t":1,"orientations":[{q}]}}]}}"#),
+            r#"{"type":"samples","heading":null,"samples":[]}"#.to_string(),
+            r#"{"type":"samples","samples":null}"#.to_string(),
+            format!(
+                r#"{{"type":"samples","samples":[{{"t":"x","orientations":[{q}]}},{{"t":2,"orientations":[{q}]}}]}}"#
+            ),
+            format!(
+                r#"{{"type":"samples","samples":[{{"type":"open","t":1,"orientations":[{q}]}}]}}"#
+            ),
+            format!(r#"{{"type":"sample","t":1,"t":2,"orientations":[{q}]}}"#),
+            format!(r#"{{"type":"sample","t":1,"orientations":[{{"quat":[1,0,0]}}]}}"#),
+            r#"{"type":"open","subject_id":1}"#.to_string(),
+            r#"{"type":"nope"}"#.to_string(),
+            r#"not json"#.to_string(),
+            r#"{"type":"sample","t":1e999,"orientations":[]}"#.to_string(),
+        ];
+        for t in &texts {
+            let fast = parse_gateway(t);
+            let full = parse_gateway_full(t);
+            assert_eq!(format!("{fast:?}"), format!("{full:?}"), "{t}");
+        }
+        // And the valid ones did take the fast path.
+        for t in &texts[..5] {
+            assert!(
+                serde_json::from_str::<Fast>(t)
+                    .ok()
+                    .and_then(Fast::message)
+                    .is_some(),
+                "{t}"
+            );
+        }
     }
 
     #[test]

@@ -17,6 +17,13 @@ pub struct HttpLabels {
 }
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ShedLabels {
+    /// `late` (the sample waited longer than the shed limit before it was read) or `storage`
+    /// (the estimate writer's queue was full).
+    pub reason: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct JobLabels {
     /// `done` or `failed`.
     pub status: String,
@@ -46,6 +53,8 @@ pub struct Metrics {
     pub estimate_latency: Histogram,
     pub operator_lag_dropped: Counter,
     pub writer_queue_depth: Gauge,
+    pub shed_samples: Family<ShedLabels, Counter>,
+    pub opens_refused: Counter,
     pub jobs_queued: Gauge,
     pub jobs: Family<JobLabels, Counter>,
     pub job_duration: HistogramFamily<JobLabels>,
@@ -70,6 +79,8 @@ impl Metrics {
             estimate_latency: latency_histogram(),
             operator_lag_dropped: Counter::default(),
             writer_queue_depth: Gauge::default(),
+            shed_samples: Family::default(),
+            opens_refused: Counter::default(),
             jobs_queued: Gauge::default(),
             jobs: Family::default(),
             job_duration: Family::new_with_constructor(job_histogram),
@@ -111,6 +122,16 @@ impl Metrics {
             "writer_queue_depth",
             "Gateway messages waiting for the estimate writer",
             m.writer_queue_depth.clone(),
+        );
+        r.register(
+            "gateway_shed_samples",
+            "Samples refused under overload (the gateway was told with a shed message), by reason",
+            m.shed_samples.clone(),
+        );
+        r.register(
+            "gateway_opens_refused",
+            "New streams refused (close 1013) because samples were shed in the last seconds",
+            m.opens_refused.clone(),
         );
         r.register(
             "jobs_queued",

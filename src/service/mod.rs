@@ -33,7 +33,15 @@ pub struct AppState {
     pub uploads: Arc<tokio::sync::Semaphore>,
     /// SHA-256 of the metrics token (`--metrics-token`), which may read `/metrics`.
     pub metrics_token: Option<String>,
+    /// A gateway message whose oldest sample is later than the stream's usual by more than
+    /// this (seconds) is shed (`--shed-after-ms`).
+    pub shed_after_s: f64,
 }
+
+/// Default of `--shed-after-ms`: half a second. An estimate older than that is of little use to
+/// a gateway or an operator, and a service that is behind catches up by shedding instead of
+/// answering ever later.
+pub const DEFAULT_SHED_AFTER_MS: u64 = 500;
 
 impl AppState {
     pub fn new(
@@ -52,6 +60,7 @@ impl AppState {
             metrics,
             uploads: Arc::new(tokio::sync::Semaphore::new(ingest::HEAVY_UPLOADS)),
             metrics_token: None,
+            shed_after_s: DEFAULT_SHED_AFTER_MS as f64 / 1000.0,
         }
     }
 

@@ -30,6 +30,12 @@ pub enum StoreError {
 
 type Result<T> = std::result::Result<T, StoreError>;
 
+mod estimates;
+pub use estimates::{
+    BlockCutter, BlockWrite, CheckpointRow, EstimateRow, MAX_BLOCK, MAX_BLOCK_SPAN_S, Packed,
+    RECORD, StreamRow, decode as decode_block, encode as encode_block,
+};
+
 fn not_found(what: &'static str, id: impl ToString) -> StoreError {
     StoreError::NotFound {
         what,
@@ -227,29 +233,6 @@ pub struct EvaluationRow {
     pub created_at: i64,
 }
 
-/// A stream row.
-#[derive(Clone, Debug, PartialEq)]
-pub struct StreamRow {
-    pub id: String,
-    pub subject_id: i64,
-    pub model_version: i64,
-    pub closed: bool,
-    /// What `open` asked for (JSON), `None` for streams opened before schema version 2.
-    pub initial: Option<String>,
-    /// Every estimate with `seq <= durable_seq` is stored; -1 when none is.
-    pub durable_seq: i64,
-    /// The tracker's state after estimate `durable_seq` (JSON), where one was written.
-    pub checkpoint: Option<String>,
-}
-
-/// A stream's tracker checkpoint, written with the estimates up to `seq`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct CheckpointRow {
-    pub stream_id: String,
-    pub seq: i64,
-    pub state: String,
-}
-
 /// An `Idempotency-Key` claimed by a creating request: written in the same transaction as what
 /// it creates.
 #[derive(Clone, Debug, PartialEq)]
@@ -271,21 +254,6 @@ pub struct IdemRecord {
     pub resource: Option<serde_json::Value>,
     /// The first answer, once it was sent.
     pub response: Option<(u16, String)>,
-}
-
-/// One stored estimate.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EstimateRow {
-    pub stream_id: String,
-    pub seq: i64,
-    pub subject_id: i64,
-    pub t: f64,
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
-    pub heading: f64,
-    pub cluster: Option<i64>,
-    pub gap: bool,
 }
 
 /// The database.
@@ -314,7 +282,9 @@ impl Store {
             .connect_with(opts)
             .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
-        Ok(Store { pool })
+        let store = Store { pool };
+        store.convert_legacy_estimates().await?;
+        Ok(store)
     }
 
     /// A write transaction. `BEGIN IMMEDIATE` takes the write lock up front (waiting up to the busy
@@ -1081,213 +1051,5 @@ impl Store {
         .fetch_all(&self.pool)
         .await?;
         rows.iter().map(Self::evaluation_from).collect()
-    }
-
-    // ----- streams and estimates -----
-
-    /// A new stream; `initial` is what `open` asked for (JSON).
-    pub async fn insert_stream(
-        &self,
-        id: &str,
-        subject_id: i64,
-        model_version: i64,
-        initial: &str,
-    ) -> Result<()> {
-        sqlx::query(
-            "INSERT INTO streams (id, subject_id, model_version, created_at, initial) \
-             VALUES (?, ?, ?, ?, ?)",
-        )
-        .bind(id)
-        .bind(subject_id)
-        .bind(model_version)
-        .bind(now_ms())
-        .bind(initial)
-        .execute(&self.pool)
-        .await?;
-        Ok(())
-    }
-
-    pub async fn stream(&self, id: &str) -> Result<Option<StreamRow>> {
-        let row = sqlx::query(
-            "SELECT id, subject_id, model_version, closed, initial, durable_seq, checkpoint \
-             FROM streams WHERE id = ?",
-        )
-        .bind(id)
-        .fetch_optional(&self.pool)
-        .await?;
-        Ok(row.map(|r| StreamRow {
-            id: r.get(0),
-            subject_id: r.get(1),
-            model_version: r.get(2),
-            closed: r.get::<i64, _>(3) != 0,
-            initial: r.get(4),
-            durable_seq: r.get(5),
-            checkpoint: r.get(6),
-        }))
-    }
-
-    pub async fn close_stream(&self, id: &str) -> Result<()> {
-        sqlx::query("UPDATE streams SET closed = 1 WHERE id = ?")
-            .bind(id)
-            .execute(&self.pool)
-            .await?;
-        Ok(())
-    }
-
-    /// Writes estimates and the streams' checkpoints in one transaction: a checkpoint is
-    /// durable exactly when the estimates up to its seq are.
-    pub async fn insert_estimates(
-        &self,
-        rows: &[EstimateRow],
-        checkpoints: &[CheckpointRow],
-    ) -> Result<()> {
-        if rows.is_empty() && checkpoints.is_empty() {
-            return Ok(());
-        }
-        let mut tx = self.write_tx().await?;
-        for c in checkpoints {
-            sqlx::query("UPDATE streams SET durable_seq = ?, checkpoint = ? WHERE id = ?")
-                .bind(c.seq)
-                .bind(&c.state)
-                .bind(&c.stream_id)
-                .execute(&mut *tx)
-                .await?;
-        }
-        // Multi-row statements of up to 64 rows (10 parameters each, under SQLite's limit).
-        for chunk in rows.chunks(64) {
-            let mut sql = String::from(
-                "INSERT INTO estimates (stream_id, seq, subject_id, t, x, y, z, heading, cluster, \
-                 gap) VALUES ",
-            );
-            for i in 0..chunk.len() {
-                sql.push_str(if i == 0 { "" } else { ", " });
-                sql.push_str("(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)");
-            }
-            let mut q = sqlx::query(AssertSqlSafe(sql));
-            for r in chunk {
-                q = q
-                    .bind(&r.stream_id)
-                    .bind(r.seq)
-                    .bind(r.subject_id)
-                    .bind(r.t)
-                    .bind(r.x)
-                    .bind(r.y)
-                    .bind(r.z)
-                    .bind(r.heading)
-                    .bind(r.cluster)
-                    .bind(r.gap as i64);
-            }
-            q.execute(&mut *tx).await?;
-        }
-        tx.commit().await?;
-        Ok(())
-    }
-
-    fn estimate_from(r: &sqlx::sqlite::SqliteRow) -> EstimateRow {
-        EstimateRow {
-            stream_id: r.get(0),
-            seq: r.get(1),
-            subject_id: r.get(2),
-            t: r.get(3),
-            x: r.get(4),
-            y: r.get(5),
-            z: r.get(6),
-            heading: r.get(7),
-            cluster: r.get(8),
-            gap: r.get::<i64, _>(9) != 0,
-        }
-    }
-
-    const ESTIMATE_COLS: &'static str =
-        "stream_id, seq, subject_id, t, x, y, z, heading, cluster, gap";
-
-    /// The last stored estimate of a stream.
-    pub async fn last_estimate_of_stream(&self, stream_id: &str) -> Result<Option<EstimateRow>> {
-        let row = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {} FROM estimates WHERE stream_id = ? ORDER BY seq DESC LIMIT 1",
-            Self::ESTIMATE_COLS
-        )))
-        .bind(stream_id)
-        .fetch_optional(&self.pool)
-        .await?;
-        Ok(row.as_ref().map(Self::estimate_from))
-    }
-
-    /// The last stored estimate of every subject (by insertion), with the stream's model version.
-    pub async fn latest_estimates(&self) -> Result<Vec<(EstimateRow, i64)>> {
-        let rows = sqlx::query(
-            "SELECT e.stream_id, e.seq, e.subject_id, e.t, e.x, e.y, e.z, e.heading, e.cluster, \
-             e.gap, s.model_version FROM estimates e JOIN streams s ON s.id = e.stream_id \
-             WHERE e.id IN (SELECT MAX(id) FROM estimates GROUP BY subject_id) ORDER BY e.subject_id",
-        )
-        .fetch_all(&self.pool)
-        .await?;
-        Ok(rows
-            .iter()
-            .map(|r| (Self::estimate_from(r), r.get::<i64, _>(10)))
-            .collect())
-    }
-
-    /// A subject's estimates with `from <= t <= to` (each bound optional), optionally of one
-    /// stream, in the order they were made, thinned to the indices `pick(total)` returns
-    /// (ascending). Returns the total in range and the picked rows. Rows are streamed from the
-    /// database, so memory is bounded by what is picked, not by the history's length; the count
-    /// and the rows read the same snapshot (rows up to the largest id counted).
-    pub async fn track(
-        &self,
-        subject_id: i64,
-        stream_id: Option<&str>,
-        from: Option<f64>,
-        to: Option<f64>,
-        pick: impl FnOnce(usize) -> Vec<usize>,
-    ) -> Result<(usize, Vec<EstimateRow>)> {
-        use futures_util::TryStreamExt;
-        const WHERE: &str = "subject_id = ? AND (? IS NULL OR stream_id = ?) \
-             AND (? IS NULL OR t >= ?) AND (? IS NULL OR t <= ?)";
-        let (total, max_id): (i64, Option<i64>) = sqlx::query_as(AssertSqlSafe(format!(
-            "SELECT COUNT(*), MAX(id) FROM estimates WHERE {WHERE}"
-        )))
-        .bind(subject_id)
-        .bind(stream_id)
-        .bind(stream_id)
-        .bind(from)
-        .bind(from)
-        .bind(to)
-        .bind(to)
-        .fetch_one(&self.pool)
-        .await?;
-        let total = total as usize;
-        let Some(max_id) = max_id else {
-            return Ok((0, Vec::new()));
-        };
-        let wanted = pick(total);
-        let mut out = Vec::with_capacity(wanted.len());
-        let mut next = wanted.iter().copied().peekable();
-        let sql = format!(
-            "SELECT {} FROM estimates WHERE {WHERE} AND id <= ? ORDER BY id",
-            Self::ESTIMATE_COLS
-        );
-        let mut rows = sqlx::query(AssertSqlSafe(sql))
-            .bind(subject_id)
-            .bind(stream_id)
-            .bind(stream_id)
-            .bind(from)
-            .bind(from)
-            .bind(to)
-            .bind(to)
-            .bind(max_id)
-            .fetch(&self.pool);
-        let mut i = 0usize;
-        while let Some(&want) = next.peek() {
-            let Some(r) = rows.try_next().await? else {
-                break;
-            };
-            if i == want {
-                out.push(Self::estimate_from(&r));
-                next.next();
-            }
-            i += 1;
-        }
-        Ok((total, out))
     }
 }

@@ -54,11 +54,17 @@ impl TestServer {
     /// Starts a server on an existing (or new) database file; `admin` is empty unless the
     /// database was new.
     pub async fn start_on(db: PathBuf) -> TestServer {
+        TestServer::start_with(db, posetrack::service::DEFAULT_SHED_AFTER_MS).await
+    }
+
+    /// [`TestServer::start_on`] with a shed limit (`--shed-after-ms`).
+    pub async fn start_with(db: PathBuf, shed_after_ms: u64) -> TestServer {
         let server = Server::start(ServerConfig {
             db: db.clone(),
             bind: "127.0.0.1:0".into(),
             static_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),
             metrics_token: Some(METRICS_TOKEN.into()),
+            shed_after_ms,
         })
         .await
         .expect("server starts");

@@ -1,0 +1,710 @@
+//! Streams and their estimates, stored in blocks.
+//!
+//! A block is one row of `estimate_blocks`: consecutive seqs of one stream (at most
+//! [`MAX_BLOCK`] estimates spanning at most [`MAX_BLOCK_SPAN_S`] of stream time), packed
+//! little-endian in `data`, [`RECORD`] bytes each:
+//!
+//! | bytes | field |
+//! |---|---|
+//! | 0..40 | `t`, `x`, `y`, `z`, `heading` (f64) |
+//! | 40..44 | `cluster` (u32; `u32::MAX` for none) |
+//! | 44 | `gap` (0 or 1) |
+//!
+//! seq is `first_seq + i`. The values are the f64 bits the gateway was sent, so a stored estimate
+//! is bit-identical to the answer. Per estimate that is 45 bytes of data plus a share of one row
+//! and two index entries per block (see BENCHMARKS.md for the measured disk per estimate).
+
+use super::{Result, Store, StoreError, now_ms};
+use serde::{Deserialize, Serialize};
+use sqlx::{AssertSqlSafe, Row};
+use std::collections::HashMap;
+
+/// Bytes per packed estimate.
+pub const RECORD: usize = 45;
+/// Estimates per block at most (the `n` check of the table).
+pub const MAX_BLOCK: usize = 256;
+/// Stream time one block spans at most, seconds. A history query with a lower time bound
+/// `from` reads the blocks with `t_first >= from - MAX_BLOCK_SPAN_S`, an index range.
+pub const MAX_BLOCK_SPAN_S: f64 = 10.0;
+
+/// One stored estimate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EstimateRow {
+    pub stream_id: String,
+    pub seq: i64,
+    pub subject_id: i64,
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub heading: f64,
+    pub cluster: Option<i64>,
+    pub gap: bool,
+}
+
+/// An estimate's values as a block stores them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Packed {
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub heading: f64,
+    pub cluster: Option<u32>,
+    pub gap: bool,
+}
+
+impl Packed {
+    fn write(&self, out: &mut Vec<u8>) {
+        for v in [self.t, self.x, self.y, self.z, self.heading] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&self.cluster.unwrap_or(u32::MAX).to_le_bytes());
+        out.push(self.gap as u8);
+    }
+
+    fn read(b: &[u8]) -> Packed {
+        let f = |i: usize| f64::from_le_bytes(b[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
+        let c = u32::from_le_bytes(b[40..44].try_into().expect("4 bytes"));
+        Packed {
+            t: f(0),
+            x: f(1),
+            y: f(2),
+            z: f(3),
+            heading: f(4),
+            cluster: (c != u32::MAX).then_some(c),
+            gap: b[44] != 0,
+        }
+    }
+}
+
+/// Packs estimates for a block's `data`.
+pub fn encode(estimates: &[Packed]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(estimates.len() * RECORD);
+    for e in estimates {
+        e.write(&mut out);
+    }
+    out
+}
+
+/// Unpacks a block's `data` (`n` estimates).
+pub fn decode(data: &[u8], n: usize) -> Result<Vec<Packed>> {
+    if data.len() != n * RECORD {
+        return Err(StoreError::Conflict(format!(
+            "an estimate block holds {} bytes for {n} estimates",
+            data.len()
+        )));
+    }
+    Ok(data.chunks_exact(RECORD).map(Packed::read).collect())
+}
+
+/// Consecutive estimates of one stream to store as one block (`estimates` is not empty, at most
+/// [`MAX_BLOCK`] long and spans at most [`MAX_BLOCK_SPAN_S`]; the writer cuts blocks so).
+#[derive(Clone, Debug, PartialEq)]
+pub struct BlockWrite {
+    /// The stream's `num`.
+    pub stream: i64,
+    pub subject_id: i64,
+    pub first_seq: i64,
+    pub estimates: Vec<Packed>,
+}
+
+/// A stream's tracker checkpoint, written with its estimates up to `seq`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CheckpointRow {
+    /// The stream's `num`.
+    pub stream: i64,
+    pub seq: i64,
+    pub state: String,
+}
+
+/// A stream row.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StreamRow {
+    pub id: String,
+    /// The stream's small integer key (estimate blocks refer to it).
+    pub num: i64,
+    pub subject_id: i64,
+    pub model_version: i64,
+    pub closed: bool,
+    /// What `open` asked for (JSON), `None` for streams opened before schema version 2.
+    pub initial: Option<String>,
+    /// Every estimate with `seq <= durable_seq` is stored; -1 when none is.
+    pub durable_seq: i64,
+    /// The tracker's state after estimate `durable_seq` (JSON), where one was written.
+    pub checkpoint: Option<String>,
+}
+
+fn est_row(stream_id: &str, subject_id: i64, seq: i64, p: &Packed) -> EstimateRow {
+    EstimateRow {
+        stream_id: stream_id.to_string(),
+        seq,
+        subject_id,
+        t: p.t,
+        x: p.x,
+        y: p.y,
+        z: p.z,
+        heading: p.heading,
+        cluster: p.cluster.map(i64::from),
+        gap: p.gap,
+    }
+}
+
+/// Where a history query reads: `subject_id`, optionally one stream, optionally `from <= t <= to`.
+struct Range {
+    subject_id: i64,
+    stream: Option<i64>,
+    from: Option<f64>,
+    to: Option<f64>,
+    max_id: i64,
+}
+
+impl Range {
+    /// The WHERE clause (only the bounds that are given, so SQLite uses the index range).
+    fn clause(&self) -> String {
+        let mut w = String::from("subject_id = ? AND id <= ?");
+        if self.stream.is_some() {
+            w.push_str(" AND stream = ?");
+        }
+        if self.from.is_some() {
+            w.push_str(" AND t_first >= ? AND t_last >= ?");
+        }
+        if self.to.is_some() {
+            w.push_str(" AND t_first <= ?");
+        }
+        w
+    }
+
+    fn bind<'q>(
+        &self,
+        mut q: sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
+    ) -> sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
+        q = q.bind(self.subject_id).bind(self.max_id);
+        if let Some(s) = self.stream {
+            q = q.bind(s);
+        }
+        if let Some(f) = self.from {
+            q = q.bind(f - MAX_BLOCK_SPAN_S).bind(f);
+        }
+        if let Some(t) = self.to {
+            q = q.bind(t);
+        }
+        q
+    }
+
+    /// Whether every estimate of a block with these times is in range.
+    fn holds(&self, t_first: f64, t_last: f64) -> bool {
+        self.from.is_none_or(|f| t_first >= f) && self.to.is_none_or(|t| t_last <= t)
+    }
+
+    fn contains(&self, t: f64) -> bool {
+        self.from.is_none_or(|f| t >= f) && self.to.is_none_or(|to| t <= to)
+    }
+}
+
+impl Store {
+    /// A new stream; `initial` is what `open` asked for (JSON). Returns its `num`.
+    pub async fn insert_stream(
+        &self,
+        id: &str,
+        subject_id: i64,
+        model_version: i64,
+        initial: &str,
+    ) -> Result<i64> {
+        let num: i64 = sqlx::query_scalar(
+            "INSERT INTO streams (id, subject_id, model_version, created_at, initial, num) \
+             VALUES (?, ?, ?, ?, ?, (SELECT IFNULL(MAX(num), 0) + 1 FROM streams)) RETURNING num",
+        )
+        .bind(id)
+        .bind(subject_id)
+        .bind(model_version)
+        .bind(now_ms())
+        .bind(initial)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(num)
+    }
+
+    pub async fn stream(&self, id: &str) -> Result<Option<StreamRow>> {
+        let row = sqlx::query(
+            "SELECT id, num, subject_id, model_version, closed, initial, durable_seq, checkpoint \
+             FROM streams WHERE id = ?",
+        )
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(row.map(|r| StreamRow {
+            id: r.get(0),
+            num: r.get(1),
+            subject_id: r.get(2),
+            model_version: r.get(3),
+            closed: r.get::<i64, _>(4) != 0,
+            initial: r.get(5),
+            durable_seq: r.get(6),
+            checkpoint: r.get(7),
+        }))
+    }
+
+    pub async fn close_stream(&self, id: &str) -> Result<()> {
+        sqlx::query("UPDATE streams SET closed = 1 WHERE id = ?")
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Writes estimate blocks and the streams' checkpoints in one transaction: a checkpoint is
+    /// durable exactly when the estimates up to its seq are.
+    pub async fn insert_estimates(
+        &self,
+        blocks: &[BlockWrite],
+        checkpoints: &[CheckpointRow],
+    ) -> Result<()> {
+        if blocks.is_empty() && checkpoints.is_empty() {
+            return Ok(());
+        }
+        let mut tx = self.write_tx().await?;
+        insert_blocks(&mut tx, blocks).await?;
+        // One UPDATE ... FROM (VALUES ...) per 100 streams (4 parameters each).
+        let now = now_ms();
+        for chunk in checkpoints.chunks(100) {
+            let mut sql = String::from(
+                "UPDATE streams SET durable_seq = v.column2, checkpoint = v.column3, \
+                 updated_at = ? FROM (VALUES ",
+            );
+            for i in 0..chunk.len() {
+                sql.push_str(if i == 0 { "(?, ?, ?)" } else { ", (?, ?, ?)" });
+            }
+            sql.push_str(") AS v WHERE streams.num = v.column1");
+            let mut q = sqlx::query(AssertSqlSafe(sql)).bind(now);
+            for c in chunk {
+                q = q.bind(c.stream).bind(c.seq).bind(&c.state);
+            }
+            q.execute(&mut *tx).await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// The last stored estimate of a stream.
+    pub async fn last_estimate_of_stream(&self, stream_id: &str) -> Result<Option<EstimateRow>> {
+        let row = sqlx::query(
+            "SELECT b.subject_id, b.first_seq, b.n, b.data FROM estimate_blocks b \
+             JOIN streams s ON s.num = b.stream WHERE s.id = ? \
+             ORDER BY b.first_seq DESC LIMIT 1",
+        )
+        .bind(stream_id)
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some(r) = row else { return Ok(None) };
+        let (subject_id, first, n): (i64, i64, i64) = (r.get(0), r.get(1), r.get(2));
+        let data: Vec<u8> = r.get(3);
+        let e = decode(&data, n as usize)?;
+        let last = e.last().expect("n >= 1");
+        Ok(Some(est_row(stream_id, subject_id, first + n - 1, last)))
+    }
+
+    /// The last durable estimate of every subject (of its most recently written stream), with
+    /// the stream's model version. One index lookup per subject, not a scan of the history.
+    pub async fn latest_estimates(&self) -> Result<Vec<(EstimateRow, i64)>> {
+        let rows = sqlx::query(
+            "SELECT s.id, s.model_version, b.subject_id, b.first_seq, b.n, b.data \
+             FROM subjects j \
+             JOIN streams s ON s.rowid = (SELECT rowid FROM streams WHERE subject_id = j.id \
+                 AND updated_at IS NOT NULL ORDER BY updated_at DESC, rowid DESC LIMIT 1) \
+             JOIN estimate_blocks b ON b.id = (SELECT id FROM estimate_blocks \
+                 WHERE stream = s.num ORDER BY first_seq DESC LIMIT 1) \
+             ORDER BY j.id",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        let mut out = Vec::with_capacity(rows.len());
+        for r in &rows {
+            let (id, version, subject_id, first, n): (String, i64, i64, i64, i64) =
+                (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4));
+            let data: Vec<u8> = r.get(5);
+            let e = decode(&data, n as usize)?;
+            let last = e.last().expect("n >= 1");
+            out.push((est_row(&id, subject_id, first + n - 1, last), version));
+        }
+        Ok(out)
+    }
+
+    /// A subject's estimates with `from <= t <= to` (each bound optional), optionally of one
+    /// stream, in time order (blocks by `t_first`, then seq), thinned to the indices `pick(total)`
+    /// returns (ascending). Returns the total in range and the picked rows.
+    ///
+    /// Served by the covering index `(subject_id, t_first, t_last, n)`: the total is a sum over
+    /// index entries (blocks wholly inside the range) plus the estimates of the few blocks that
+    /// straddle a bound; the picked rows come from the blocks that hold them. Memory is bounded
+    /// by what is picked and the straddling blocks, not by the history's length; the count and
+    /// the rows read the same blocks (those up to the largest block id at the start).
+    pub async fn track(
+        &self,
+        subject_id: i64,
+        stream_id: Option<&str>,
+        from: Option<f64>,
+        to: Option<f64>,
+        pick: impl FnOnce(usize) -> Vec<usize>,
+    ) -> Result<(usize, Vec<EstimateRow>)> {
+        use futures_util::TryStreamExt;
+        let stream = match stream_id {
+            Some(id) => {
+                let num: Option<i64> =
+                    sqlx::query_scalar("SELECT num FROM streams WHERE id = ? AND subject_id = ?")
+                        .bind(id)
+                        .bind(subject_id)
+                        .fetch_optional(&self.pool)
+                        .await?;
+                match num {
+                    Some(n) => Some(n),
+                    None => return Ok((0, Vec::new())),
+                }
+            }
+            None => None,
+        };
+        let max_id: Option<i64> = sqlx::query_scalar("SELECT MAX(id) FROM estimate_blocks")
+            .fetch_one(&self.pool)
+            .await?;
+        let Some(max_id) = max_id else {
+            return Ok((0, Vec::new()));
+        };
+        let range = Range {
+            subject_id,
+            stream,
+            from,
+            to,
+            max_id,
+        };
+        let w = range.clause();
+        // Blocks wholly in range count by their n; the straddling ones are read.
+        let mut total: usize = 0;
+        let mut straddling: HashMap<i64, Vec<usize>> = HashMap::new();
+        {
+            let sql = format!("SELECT id, n, t_first, t_last FROM estimate_blocks WHERE {w}");
+            let mut rows = range
+                .bind(sqlx::query(AssertSqlSafe(sql)))
+                .fetch(&self.pool);
+            let mut edge = Vec::new();
+            while let Some(r) = rows.try_next().await? {
+                let (id, n, t0, t1): (i64, i64, f64, f64) =
+                    (r.get(0), r.get(1), r.get(2), r.get(3));
+                if range.holds(t0, t1) {
+                    total += n as usize;
+                } else {
+                    edge.push(id);
+                }
+            }
+            drop(rows);
+            for (id, _, _, est) in self.blocks_by_id(&edge).await? {
+                let inside: Vec<usize> = (0..est.len())
+                    .filter(|&i| range.contains(est[i].t))
+                    .collect();
+                total += inside.len();
+                straddling.insert(id, inside);
+            }
+        }
+        let wanted = pick(total);
+        if wanted.is_empty() {
+            return Ok((total, Vec::new()));
+        }
+        // Which block (and which of its in-range estimates) holds each wanted index.
+        let mut need: Vec<(i64, Vec<usize>)> = Vec::new();
+        {
+            let sql = format!(
+                "SELECT id, n FROM estimate_blocks WHERE {w} ORDER BY subject_id, t_first, t_last, n, stream, id"
+            );
+            let mut rows = range
+                .bind(sqlx::query(AssertSqlSafe(sql)))
+                .fetch(&self.pool);
+            let mut next = wanted.iter().copied().peekable();
+            let mut base = 0usize;
+            while next.peek().is_some() {
+                let Some(r) = rows.try_next().await? else {
+                    break;
+                };
+                let (id, n): (i64, i64) = (r.get(0), r.get(1));
+                let k = match straddling.get(&id) {
+                    Some(inside) => inside.len(),
+                    None => n as usize,
+                };
+                let mut here = Vec::new();
+                while let Some(&i) = next.peek() {
+                    if i >= base + k {
+                        break;
+                    }
+                    here.push(i - base);
+                    next.next();
+                }
+                if !here.is_empty() {
+                    need.push((id, here));
+                }
+                base += k;
+            }
+        }
+        let mut out = Vec::with_capacity(wanted.len());
+        let mut names: HashMap<i64, String> = HashMap::new();
+        for chunk in need.chunks(256) {
+            let ids: Vec<i64> = chunk.iter().map(|(id, _)| *id).collect();
+            let blocks: HashMap<i64, (i64, i64, Vec<Packed>)> = self
+                .blocks_by_id(&ids)
+                .await?
+                .into_iter()
+                .map(|(id, stream, first, est)| (id, (stream, first, est)))
+                .collect();
+            for (id, offsets) in chunk {
+                let (stream, first, est) = &blocks[id];
+                if !names.contains_key(stream) {
+                    let name: String = sqlx::query_scalar("SELECT id FROM streams WHERE num = ?")
+                        .bind(stream)
+                        .fetch_one(&self.pool)
+                        .await?;
+                    names.insert(*stream, name);
+                }
+                let name = &names[stream];
+                for &o in offsets {
+                    // The o-th in-range estimate of the block.
+                    let i = match straddling.get(id) {
+                        Some(inside) => inside[o],
+                        None => o,
+                    };
+                    out.push(est_row(name, subject_id, first + i as i64, &est[i]));
+                }
+            }
+        }
+        Ok((total, out))
+    }
+
+    /// Blocks by id: (id, stream num, first_seq, estimates).
+    async fn blocks_by_id(&self, ids: &[i64]) -> Result<Vec<(i64, i64, i64, Vec<Packed>)>> {
+        let mut out = Vec::with_capacity(ids.len());
+        for chunk in ids.chunks(256) {
+            let mut sql = String::from(
+                "SELECT id, stream, first_seq, n, data FROM estimate_blocks WHERE id IN (",
+            );
+            for i in 0..chunk.len() {
+                sql.push_str(if i == 0 { "?" } else { ", ?" });
+            }
+            sql.push(')');
+            let mut q = sqlx::query(AssertSqlSafe(sql));
+            for id in chunk {
+                q = q.bind(id);
+            }
+            for r in q.fetch_all(&self.pool).await? {
+                let n: i64 = r.get(3);
+                let data: Vec<u8> = r.get(4);
+                out.push((r.get(0), r.get(1), r.get(2), decode(&data, n as usize)?));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Converts the estimates of schema version 1 (one row each, table `estimates`) into blocks
+    /// and drops that table, in one transaction. Nothing to do once it is gone.
+    pub(super) async fn convert_legacy_estimates(&self) -> Result<u64> {
+        let exists: Option<String> = sqlx::query_scalar(
+            "SELECT name FROM sqlite_master WHERE type = 'table' AND name = 'estimates'",
+        )
+        .fetch_optional(&self.pool)
+        .await?;
+        if exists.is_none() {
+            return Ok(0);
+        }
+        let mut tx = self.write_tx().await?;
+        let streams: Vec<(String, i64, i64)> = sqlx::query_as(
+            "SELECT s.id, s.num, s.subject_id FROM streams s \
+             WHERE EXISTS (SELECT 1 FROM estimates e WHERE e.stream_id = s.id) ORDER BY s.num",
+        )
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut converted = 0u64;
+        for (id, num, subject_id) in streams {
+            let mut after = -1i64;
+            loop {
+                let rows = sqlx::query(
+                    "SELECT seq, t, x, y, z, heading, cluster, gap FROM estimates \
+                     WHERE stream_id = ? AND seq > ? ORDER BY seq LIMIT 25600",
+                )
+                .bind(&id)
+                .bind(after)
+                .fetch_all(&mut *tx)
+                .await?;
+                let Some(last) = rows.last() else { break };
+                after = last.get(0);
+                let mut cut = BlockCutter::new(num, subject_id);
+                for r in &rows {
+                    let p = Packed {
+                        t: r.get(1),
+                        x: r.get(2),
+                        y: r.get(3),
+                        z: r.get(4),
+                        heading: r.get(5),
+                        cluster: r.get::<Option<i64>, _>(6).map(|c| c as u32),
+                        gap: r.get::<i64, _>(7) != 0,
+                    };
+                    cut.push(r.get(0), p);
+                }
+                converted += rows.len() as u64;
+                insert_blocks(&mut tx, &cut.finish()).await?;
+            }
+            sqlx::query("UPDATE streams SET updated_at = created_at WHERE num = ?")
+                .bind(num)
+                .execute(&mut *tx)
+                .await?;
+        }
+        sqlx::query("DROP TABLE estimates")
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        if converted > 0 {
+            tracing::info!(
+                estimates = converted,
+                "converted stored estimates to blocks"
+            );
+        }
+        Ok(converted)
+    }
+}
+
+/// Multi-row inserts of up to 100 blocks (7 parameters each).
+async fn insert_blocks(
+    tx: &mut sqlx::Transaction<'static, sqlx::Sqlite>,
+    blocks: &[BlockWrite],
+) -> Result<()> {
+    for chunk in blocks.chunks(100) {
+        let mut sql = String::from(
+            "INSERT INTO estimate_blocks (stream, first_seq, n, subject_id, t_first, t_last, data) \
+             VALUES ",
+        );
+        for i in 0..chunk.len() {
+            sql.push_str(if i == 0 { "" } else { ", " });
+            sql.push_str("(?, ?, ?, ?, ?, ?, ?)");
+        }
+        let mut q = sqlx::query(AssertSqlSafe(sql));
+        for b in chunk {
+            let (Some(first), Some(last)) = (b.estimates.first(), b.estimates.last()) else {
+                return Err(StoreError::Conflict("an empty estimate block".into()));
+            };
+            q = q
+                .bind(b.stream)
+                .bind(b.first_seq)
+                .bind(b.estimates.len() as i64)
+                .bind(b.subject_id)
+                .bind(first.t)
+                .bind(last.t)
+                .bind(encode(&b.estimates));
+        }
+        q.execute(&mut **tx).await?;
+    }
+    Ok(())
+}
+
+/// Cuts one stream's estimates (in seq order) into blocks: a new block at a seq gap, at
+/// [`MAX_BLOCK`] estimates, or past [`MAX_BLOCK_SPAN_S`] of stream time.
+#[derive(Debug)]
+pub struct BlockCutter {
+    stream: i64,
+    subject_id: i64,
+    done: Vec<BlockWrite>,
+    cur: Option<BlockWrite>,
+}
+
+impl BlockCutter {
+    pub fn new(stream: i64, subject_id: i64) -> BlockCutter {
+        BlockCutter {
+            stream,
+            subject_id,
+            done: Vec::new(),
+            cur: None,
+        }
+    }
+
+    pub fn push(&mut self, seq: i64, p: Packed) {
+        if let Some(b) = &self.cur {
+            let next = b.first_seq + b.estimates.len() as i64;
+            let full = b.estimates.len() >= MAX_BLOCK;
+            let long = p.t - b.estimates[0].t > MAX_BLOCK_SPAN_S;
+            if seq != next || full || long || p.t.is_nan() {
+                self.done.extend(self.cur.take());
+            }
+        }
+        match &mut self.cur {
+            Some(b) => b.estimates.push(p),
+            None => {
+                self.cur = Some(BlockWrite {
+                    stream: self.stream,
+                    subject_id: self.subject_id,
+                    first_seq: seq,
+                    estimates: vec![p],
+                })
+            }
+        }
+    }
+
+    /// Whether nothing was pushed.
+    pub fn is_empty(&self) -> bool {
+        self.cur.is_none() && self.done.is_empty()
+    }
+
+    pub fn finish(mut self) -> Vec<BlockWrite> {
+        self.done.extend(self.cur.take());
+        self.done
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn p(t: f64) -> Packed {
+        Packed {
+            t,
+            x: t * 2.0,
+            y: -t,
+            z: 1.0 / 3.0,
+            heading: -std::f64::consts::PI,
+            cluster: if t > 1.0 { Some(7) } else { None },
+            gap: t > 2.0,
+        }
+    }
+
+    #[test]
+    fn packing_keeps_every_bit() {
+        let v: Vec<Packed> = [0.0, 0.5, 1.5, 2.5, f64::MIN_POSITIVE, 1e300]
+            .iter()
+            .map(|&t| p(t))
+            .collect();
+        let data = encode(&v);
+        assert_eq!(data.len(), v.len() * RECORD);
+        let back = decode(&data, v.len()).unwrap();
+        for (a, b) in v.iter().zip(&back) {
+            for (x, y) in [
+                (a.t, b.t),
+                (a.x, b.x),
+                (a.y, b.y),
+                (a.z, b.z),
+                (a.heading, b.heading),
+            ] {
+                assert_eq!(x.to_bits(), y.to_bits());
+            }
+            assert_eq!((a.cluster, a.gap), (b.cluster, b.gap));
+        }
+        assert!(
+            decode(&data[1..], v.len()).is_err(),
+            "a short blob is refused"
+        );
+    }
+
+    #[test]
+    fn blocks_are_cut_at_gaps_size_and_span() {
+        let mut c = BlockCutter::new(1, 2);
+        for s in 0..300 {
+            c.push(s, p(s as f64 * 0.01));
+        }
+        c.push(301, p(3.01)); // a seq gap
+        c.push(302, p(20.0)); // more than 10 s after the block's first t
+        let b = c.finish();
+        let shape: Vec<(i64, usize)> = b.iter().map(|b| (b.first_seq, b.estimates.len())).collect();
+        assert_eq!(shape, vec![(0, 256), (256, 44), (301, 1), (302, 1)]);
+    }
+}
