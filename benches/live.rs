@@ -1,0 +1,1567 @@
+//! The live path at scale, as a bench binary (not a timed test): N gateways streaming posture
+//! samples at a fixed rate to `posetrack serve`, side by side with a bare WebSocket peer that
+//! speaks the same protocol and parses the same JSON (issue 9, target 1). Figures in
+//! BENCHMARKS.md ("Live path at 1000 gateways").
+//!
+//! ```sh
+//! # cargo bench builds target/release/posetrack too; the bench also runs
+//! # `cargo build --release --bin posetrack` itself if that binary is missing or older than src/.
+//! cargo bench --bench live -- --gateways 50 --rate-hz 100 --duration-s 10 --rounds 1   # a quick look
+//! cargo bench --bench live -- --gateways 1000 --rate-hz 100 --batch 1 --duration-s 60 --rounds 3 \
+//!     [--target both|posetrack|peer] [--threads 2] [--warmup-s 5] [--window-s 1] [--out FILE]
+//! ```
+//!
+//! Options (defaults in brackets):
+//! - `--gateways N` [1000]: gateway sockets, one subject (and stream) each.
+//! - `--rate-hz R` [100]: samples per second per gateway.
+//! - `--batch B` [1]: samples per message: `sample` messages for 1, `samples` batches above
+//!   (a message every B/R seconds).
+//! - `--duration-s S` [60]: how long the gateways send, from the common start.
+//! - `--warmup-s W` [5]: the first W seconds are not measured (the figures cover W..S).
+//! - `--rounds K` [3]: rounds; each round runs the peer first, then posetrack (`--target both`).
+//! - `--target both|posetrack|peer` [both].
+//! - `--threads T` [2]: load generator threads, each a current-thread tokio runtime driving N/T
+//!   gateways (gateway g on thread g mod T).
+//! - `--window-s X` [1]: at most X seconds of samples (R*X, at least B) in flight per gateway; a
+//!   message due while the window is full is not sent, its samples are counted as `held` (the
+//!   schedule goes on: held samples are never sent later, and never silently left out of the
+//!   figures).
+//! - `--drain-s D` [30]: after the end every gateway sends `close` and waits at most D seconds
+//!   (from the end) for `closed`.
+//! - `--out FILE` [target/live/live-<unix time>.json]: every figure as JSON.
+//! - `--train 16_11,16_13`, `--replay 16_12` (S16 trials of
+//!   `$POSETRACK_DATA/cmu/subject16_snu_retargeted_30fps`, default `../shared/data`; `--data DIR`
+//!   overrides), `--clusters K`, `--restarts R` (training parameters, default the service's),
+//!   `--setup-concurrency C` [8], `--keep-db` (keep the round's database directory).
+//!
+//! Environment: `POSETRACK_BIN` (the server binary; default `target/release/posetrack` beside this
+//! bench's binary), `POSETRACK_DATA`, `TMPDIR` (where each round's fresh database goes). The bench
+//! raises its open-files limit to the hard limit (children inherit it); with a low hard limit,
+//! `ulimit -n 8192` first.
+//!
+//! **The targets.** *posetrack*: every round starts the release server as a child process on a
+//! fresh database and a free port of 127.0.0.1, creates N subjects with a trained model each
+//! through the API (as the soak bench does: two S16 trials uploaded as BVH with MEMS noise,
+//! default training), then streams. *peer*: the bench binary re-executes itself as a child
+//! process (`--serve-peer --bind 127.0.0.1:PORT --devices a,b,...`): a tokio multi-thread runtime
+//! (worker threads = available cores, as the server has), `tokio_tungstenite::accept_async` with
+//! TCP_NODELAY on every accepted socket; per connection it answers `open` with `opened` (next_seq
+//! 0, durable_seq -1, the devices it was given), passes every later text frame through
+//! `posetrack::service::messages::parse_gateway` (the service's own parser) and answers each
+//! `sample`/`samples` with `estimate`/`estimates` built from `EstimateMsg` and serialised with
+//! `to_text` (position zero, cluster 0, `durable_seq` = the last seq), and `close` with `closed`
+//! and a close frame. So the peer pays the socket layer and the same parse and serialisation, and
+//! nothing else. Both are separate processes, so their CPU is read the same way.
+//!
+//! **The load generator.** Every gateway connects (TCP_NODELAY), sends `open` (initial_position
+//! [0,0,1], heading 0) and waits for `opened`; once all have (at most 90 s), the schedule starts
+//! at t0: gateway g sends message m at t0 + period * (g/N + m), open loop, pre-built strings (the
+//! per-frame JSON of the trial built once; no serde on the send path). Every reply answers exactly
+//! one sent message, in order: each gateway keeps a FIFO of (send instant, samples); an
+//! `estimate`/`estimates` reply pops one entry and its latency is now - send instant; a `shed`
+//! reply (`{"type":"shed","samples":n,"reason":...,"retry_after_ms":m}`: the service refused the
+//! message under overload; its samples got no seq) pops one entry and counts its samples as shed
+//! (not resent); `error` replies pop one and count as errors. Estimate replies are read with a
+//! scan for `"seq":` and `"durable_seq":` (other replies with serde_json); the answered seqs of
+//! each stream must be 0, 1, 2, ... in order, and the newest `durable_seq` is kept.
+//!
+//! **What is measured** (between t0 + warm-up and t0 + duration, "the window"): offered/s
+//! (samples scheduled in the window, sent or held), answered/s and shed/s (samples whose reply
+//! arrived in the window), held (samples scheduled in the window and not sent), latency from send
+//! to reply (p50/p95/p99/max, one value per reply message, of the replies arriving in the window;
+//! 1 % buckets), how late the generator sent (against the schedule), the CPU of the server or
+//! peer process (/proc/PID/stat utime + stime over the window) in % of one core and in µs per
+//! answered sample, the generator's own CPU (/proc/self/stat), and the machine's idle share
+//! (/proc/stat, all cores). At the end every gateway sends `close` and waits for `closed`
+//! (replies arriving after the window count as `late`). For posetrack the bench then scrapes
+//! `/metrics` (the `posetrack_gateway_shed*` and `posetrack_samples*` lines, if any), stops the
+//! server with SIGTERM and opens the SQLite file read-only: for every stream the stored seqs must
+//! be exactly 0..n-1 once each, n = the estimates its gateway was answered (missing, duplicated,
+//! extra are counted), and the database size (main file + `-wal`) per stored estimate is reported
+//! as MB per million estimates (whole file, growth since the setup, and the estimates table with
+//! its indexes from `dbstat` where available).
+//!
+//! **Output**: a Markdown table on stdout, one line per round and target (posetrack's lines carry
+//! answered(posetrack) / answered(peer) and p99(posetrack) / p99(peer) of the same round), a
+//! durability table, and the same as JSON in `--out`. Everything is bounded: a target's run ends
+//! at most `--duration-s` + `--drain-s` after its start (plus the setup, the opens and the
+//! verification); only 127.0.0.1 is used.
+
+mod support;
+
+use futures_util::{SinkExt, StreamExt};
+use posetrack::service::messages::{
+    EstimateMsg, GatewayIn, GatewayOut, Incoming, SampleItem, parse_gateway, to_text,
+};
+use serde_json::{Value, json};
+use std::cell::RefCell;
+use std::collections::{BTreeMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::rc::Rc;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+use support::{
+    Hist, SetupParams, Trial, clk_tck, free_port, loadavg1, machine_cpu, proc_stats, raise_nofile,
+    server_binary, setup, start_process, start_server, stop_server, unix_now,
+};
+use tokio::sync::watch;
+use tokio::time::sleep;
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::protocol::CloseFrame;
+use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
+
+// ---------------------------------------------------------------------------------------------
+// Configuration
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Target {
+    Peer,
+    Posetrack,
+}
+
+impl Target {
+    fn name(self) -> &'static str {
+        match self {
+            Target::Peer => "peer",
+            Target::Posetrack => "posetrack",
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+struct Config {
+    gateways: usize,
+    rate_hz: f64,
+    batch: usize,
+    duration_s: f64,
+    warmup_s: f64,
+    rounds: usize,
+    targets: Vec<Target>,
+    threads: usize,
+    window_s: f64,
+    drain_s: f64,
+    train: Vec<String>,
+    replay: String,
+    clusters: Option<usize>,
+    restarts: Option<usize>,
+    setup_concurrency: usize,
+    data: PathBuf,
+    out: Option<PathBuf>,
+    keep_db: bool,
+}
+
+const USAGE: &str = "usage: cargo bench --bench live -- [--gateways N] [--rate-hz R] [--batch B] \
+    [--duration-s S] [--warmup-s W] [--rounds K] [--target both|posetrack|peer] [--threads T] \
+    [--window-s X] [--drain-s D] [--train 16_11,16_13] [--replay 16_12] [--clusters K] \
+    [--restarts R] [--setup-concurrency C] [--data DIR] [--out FILE] [--keep-db]";
+
+fn num<T: std::str::FromStr>(name: &str, s: String) -> Result<T, String> {
+    s.parse().map_err(|_| format!("{name}: bad value {s:?}"))
+}
+
+fn parse_args(args: Vec<String>) -> Result<Config, String> {
+    let mut c = Config {
+        gateways: 1000,
+        rate_hz: 100.0,
+        batch: 1,
+        duration_s: 60.0,
+        warmup_s: 5.0,
+        rounds: 3,
+        targets: vec![Target::Peer, Target::Posetrack],
+        threads: 2,
+        window_s: 1.0,
+        drain_s: 30.0,
+        train: vec!["16_11".into(), "16_13".into()],
+        replay: "16_12".into(),
+        clusters: None,
+        restarts: None,
+        setup_concurrency: 8,
+        data: std::env::var_os("POSETRACK_DATA")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data")),
+        out: None,
+        keep_db: false,
+    };
+    let mut args = args.into_iter();
+    while let Some(a) = args.next() {
+        let mut val = |name: &str| args.next().ok_or(format!("{name} needs a value"));
+        match a.as_str() {
+            "--bench" => {} // cargo passes it to harness = false benches
+            "--gateways" => c.gateways = num(&a, val(&a)?)?,
+            "--rate-hz" => c.rate_hz = num(&a, val(&a)?)?,
+            "--batch" => c.batch = num(&a, val(&a)?)?,
+            "--duration-s" => c.duration_s = num(&a, val(&a)?)?,
+            "--warmup-s" => c.warmup_s = num(&a, val(&a)?)?,
+            "--rounds" => c.rounds = num(&a, val(&a)?)?,
+            "--target" => {
+                c.targets = match val(&a)?.as_str() {
+                    "both" => vec![Target::Peer, Target::Posetrack],
+                    "posetrack" => vec![Target::Posetrack],
+                    "peer" => vec![Target::Peer],
+                    o => return Err(format!("--target: both, posetrack or peer, not {o:?}")),
+                }
+            }
+            "--threads" => c.threads = num(&a, val(&a)?)?,
+            "--window-s" => c.window_s = num(&a, val(&a)?)?,
+            "--drain-s" => c.drain_s = num(&a, val(&a)?)?,
+            "--train" => c.train = val(&a)?.split(',').map(str::to_string).collect(),
+            "--replay" => c.replay = val(&a)?,
+            "--clusters" => c.clusters = Some(num(&a, val(&a)?)?),
+            "--restarts" => c.restarts = Some(num(&a, val(&a)?)?),
+            "--setup-concurrency" => c.setup_concurrency = num(&a, val(&a)?)?,
+            "--data" => c.data = PathBuf::from(val(&a)?),
+            "--out" => c.out = Some(PathBuf::from(val(&a)?)),
+            "--keep-db" => c.keep_db = true,
+            "-h" | "--help" => return Err(USAGE.into()),
+            other if other.starts_with("--") => return Err(format!("unknown option {other}")),
+            _ => {} // a filter cargo may pass
+        }
+    }
+    let positive = |v: f64| v > 0.0; // false for NaN too
+    if c.gateways == 0
+        || c.batch == 0
+        || c.rounds == 0
+        || c.threads == 0
+        || !positive(c.rate_hz)
+        || !positive(c.duration_s)
+        || !positive(c.window_s)
+        || !(c.drain_s >= 0.0)
+    {
+        return Err(
+            "--gateways, --batch, --rounds, --threads, --rate-hz, --duration-s and --window-s \
+             must be positive"
+                .into(),
+        );
+    }
+    if !(c.warmup_s >= 0.0 && c.warmup_s < c.duration_s) {
+        return Err("--warmup-s must lie in [0, --duration-s)".into());
+    }
+    Ok(c)
+}
+
+// ---------------------------------------------------------------------------------------------
+// The peer: a bare tokio-tungstenite server speaking the gateway protocol
+
+fn serve_peer(args: Vec<String>) -> Result<(), String> {
+    let mut bind = "127.0.0.1:0".to_string();
+    let mut devices: Vec<String> = Vec::new();
+    let mut it = args.into_iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--bind" => bind = it.next().ok_or("--bind needs a value")?,
+            "--devices" => {
+                devices = it
+                    .next()
+                    .ok_or("--devices needs a value")?
+                    .split(',')
+                    .filter(|s| !s.is_empty())
+                    .map(str::to_string)
+                    .collect()
+            }
+            _ => {}
+        }
+    }
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(cores)
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?;
+    rt.block_on(async move {
+        let l = tokio::net::TcpListener::bind(&bind)
+            .await
+            .map_err(|e| format!("{bind}: {e}"))?;
+        let addr = l.local_addr().map_err(|e| e.to_string())?;
+        {
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "peer listening on http://{addr}");
+            let _ = out.flush();
+        }
+        let devices = Arc::new(devices);
+        let salt = unix_now() ^ u64::from(std::process::id()) << 20;
+        let mut n: u64 = 0;
+        loop {
+            let (sock, _) = match l.accept().await {
+                Ok(s) => s,
+                Err(e) => {
+                    eprintln!("peer: accept: {e}");
+                    sleep(Duration::from_millis(10)).await;
+                    continue;
+                }
+            };
+            let _ = sock.set_nodelay(true);
+            n += 1;
+            let id = format!("peer-{:012x}-{n}", salt.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 16);
+            tokio::spawn(peer_conn(sock, devices.clone(), id));
+        }
+    })
+}
+
+fn peer_estimate(seq: i64, t: f64) -> EstimateMsg {
+    EstimateMsg {
+        seq,
+        t,
+        x: 0.0,
+        y: 0.0,
+        z: 0.0,
+        heading: 0.0,
+        cluster: Some(0),
+        gap: false,
+    }
+}
+
+async fn peer_conn(sock: tokio::net::TcpStream, devices: Arc<Vec<String>>, stream_id: String) {
+    let Ok(mut ws) = tokio_tungstenite::accept_async(sock).await else {
+        return;
+    };
+    let mut opened = false;
+    let mut closing = false;
+    let mut seq: i64 = 0;
+    let protocol = |why: &str| CloseFrame {
+        code: CloseCode::from(4400),
+        reason: why.to_string().into(),
+    };
+    while let Some(m) = ws.next().await {
+        let text = match m {
+            Ok(Message::Text(t)) => t,
+            Ok(Message::Close(_)) | Err(_) => break,
+            Ok(_) => continue,
+        };
+        if closing {
+            continue;
+        }
+        let reply = match (opened, parse_gateway(text.as_str())) {
+            (false, Incoming::Msg(GatewayIn::Open { subject_id, .. })) => {
+                opened = true;
+                to_text(&GatewayOut::Opened {
+                    stream_id: stream_id.clone(),
+                    subject_id,
+                    model_version: 1,
+                    resumed: false,
+                    next_seq: 0,
+                    durable_seq: -1,
+                    devices: devices.to_vec(),
+                    last: None,
+                })
+            }
+            (false, _) => {
+                let _ = ws.close(Some(protocol("the first message must be open"))).await;
+                closing = true;
+                continue;
+            }
+            (true, Incoming::Msg(GatewayIn::Sample(s))) => {
+                let estimate = peer_estimate(seq, s.t);
+                seq += 1;
+                to_text(&GatewayOut::Estimate {
+                    estimate,
+                    durable_seq: seq - 1,
+                })
+            }
+            (true, Incoming::Msg(GatewayIn::Samples { samples })) => {
+                let mut estimates = Vec::with_capacity(samples.len());
+                for it in samples {
+                    if let SampleItem::Ok(s) = it {
+                        estimates.push(peer_estimate(seq, s.t));
+                        seq += 1;
+                    }
+                }
+                to_text(&GatewayOut::Estimates {
+                    estimates,
+                    durable_seq: seq - 1,
+                })
+            }
+            (true, Incoming::Msg(GatewayIn::Close {})) => {
+                let closed = to_text(&GatewayOut::Closed {
+                    stream_id: stream_id.clone(),
+                    estimates: seq,
+                });
+                let _ = ws.send(Message::Text(closed.into())).await;
+                let _ = ws
+                    .close(Some(CloseFrame {
+                        code: CloseCode::Normal,
+                        reason: "".into(),
+                    }))
+                    .await;
+                closing = true;
+                continue;
+            }
+            (true, Incoming::Msg(_)) => {
+                let _ = ws.close(Some(protocol("open or resume twice"))).await;
+                closing = true;
+                continue;
+            }
+            (true, Incoming::Bad(e)) => to_text(&GatewayOut::Error(e)),
+            (true, Incoming::Unknown(why)) => {
+                let _ = ws.close(Some(protocol(&why))).await;
+                closing = true;
+                continue;
+            }
+        };
+        if ws.send(Message::Text(reply.into())).await.is_err() {
+            break;
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The load generator: T threads, each a current-thread runtime with N/T gateways
+
+/// What every generator thread shares (read-only but for `opened`).
+struct Common {
+    cfg: Config,
+    trial: Trial,
+    ws_url: String,
+    token: Option<String>,
+    subjects: Vec<i64>,
+    /// Gateways whose open is over (opened or failed).
+    opened: AtomicUsize,
+    /// Gateways that got `opened`.
+    opened_ok: AtomicUsize,
+    /// The common start t0, set once every gateway has opened.
+    start: watch::Receiver<Option<Instant>>,
+}
+
+impl Common {
+    fn period(&self) -> Duration {
+        Duration::from_secs_f64(self.cfg.batch as f64 / self.cfg.rate_hz)
+    }
+    fn window_samples(&self) -> u64 {
+        ((self.cfg.rate_hz * self.cfg.window_s).round() as u64).max(self.cfg.batch as u64)
+    }
+}
+
+/// Per thread: the latency of replies in the window, and how late the generator sent.
+struct Stats {
+    lat: RefCell<Hist>,
+    send_lag: RefCell<Hist>,
+}
+
+/// One gateway's figures.
+#[derive(Default)]
+struct Gw {
+    g: usize,
+    stream_id: String,
+    open_error: Option<String>,
+    /// (send instant, samples) of every unanswered message, oldest first.
+    inflight: VecDeque<(Instant, u32)>,
+    inflight_samples: u64,
+    next_msg: u64,
+    msgs_sent: u64,
+    samples_sent: u64,
+    /// Estimates received (the stream's n for the durability check), whenever they came.
+    answered: u64,
+    shed: u64,
+    errors: u64,
+    held: u64,
+    /// In the window.
+    w_offered: u64,
+    w_held: u64,
+    w_answered: u64,
+    w_shed: u64,
+    w_errors: u64,
+    /// Estimates (and shed samples) whose reply came after the window.
+    late: u64,
+    late_shed: u64,
+    /// Replies whose sample count differs from the message's.
+    count_mismatch: u64,
+    /// Replies with nothing in flight, or of an unexpected type.
+    unexpected: u64,
+    /// Seqs not 0, 1, 2, ... in order.
+    out_of_order: u64,
+    next_seq: i64,
+    newest_durable: i64,
+    closed: Option<i64>,
+    end: String,
+    disconnect: Option<String>,
+    unanswered_at_end: u64,
+    first_error: Option<String>,
+    shed_reasons: BTreeMap<String, u64>,
+}
+
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+async fn connect(c: &Common) -> Result<Ws, String> {
+    let mut req = c
+        .ws_url
+        .as_str()
+        .into_client_request()
+        .map_err(|e| e.to_string())?;
+    if let Some(t) = &c.token {
+        req.headers_mut().insert(
+            "Authorization",
+            format!("Bearer {t}").parse().map_err(|_| "header")?,
+        );
+    }
+    match tokio::time::timeout(
+        Duration::from_secs(10),
+        tokio_tungstenite::connect_async_with_config(req, None, true),
+    )
+    .await
+    {
+        Ok(Ok((ws, _))) => Ok(ws),
+        Ok(Err(e)) => Err(e.to_string()),
+        Err(_) => Err("connect timed out".into()),
+    }
+}
+
+/// Connects, sends `open`, waits for `opened` (30 s). Err(retry?, why).
+async fn open(c: &Common, st: &mut Gw, subject: i64) -> Result<Ws, (bool, String)> {
+    let mut ws = connect(c).await.map_err(|e| (true, e))?;
+    let msg = format!(
+        r#"{{"type":"open","subject_id":{subject},"initial_position":[0.0,0.0,1.0],"initial_heading":0.0}}"#
+    );
+    ws.send(Message::Text(msg.into()))
+        .await
+        .map_err(|e| (true, e.to_string()))?;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let m = tokio::time::timeout_at(deadline.into(), ws.next())
+            .await
+            .map_err(|_| (true, "no opened within 30 s".to_string()))?;
+        match m {
+            Some(Ok(Message::Text(t))) => {
+                let v: Value =
+                    serde_json::from_str(t.as_str()).map_err(|e| (false, format!("{e}: {t}")))?;
+                if v["type"] != "opened" {
+                    return Err((false, format!("expected opened, got {t}")));
+                }
+                if v["next_seq"].as_i64() != Some(0) {
+                    return Err((false, format!("a new stream with next_seq {}", v["next_seq"])));
+                }
+                let devices: Vec<String> = v["devices"]
+                    .as_array()
+                    .map(|a| {
+                        a.iter()
+                            .filter_map(|d| d.as_str().map(str::to_string))
+                            .collect()
+                    })
+                    .unwrap_or_default();
+                c.trial.devices(&devices).map_err(|e| (false, e))?;
+                st.stream_id = v["stream_id"].as_str().unwrap_or_default().to_string();
+                st.newest_durable = v["durable_seq"].as_i64().unwrap_or(-1);
+                return Ok(ws);
+            }
+            Some(Ok(Message::Close(f))) => {
+                let code = f.as_ref().map(|f| u16::from(f.code)).unwrap_or(1005);
+                return Err((
+                    matches!(code, 1001 | 1011 | 1012 | 1013),
+                    format!("closed {code} on open"),
+                ));
+            }
+            Some(Ok(_)) => continue,
+            Some(Err(e)) => return Err((true, e.to_string())),
+            None => return Err((true, "eof before opened".into())),
+        }
+    }
+}
+
+/// The integer after `key` at byte `at` (no allocation).
+fn int_at(s: &[u8], mut i: usize) -> Option<i64> {
+    while i < s.len() && s[i] == b' ' {
+        i += 1;
+    }
+    let neg = i < s.len() && s[i] == b'-';
+    if neg {
+        i += 1;
+    }
+    let start = i;
+    let mut v: i64 = 0;
+    while i < s.len() && s[i].is_ascii_digit() {
+        v = v.checked_mul(10)?.checked_add(i64::from(s[i] - b'0'))?;
+        i += 1;
+    }
+    if i == start {
+        return None;
+    }
+    Some(if neg { -v } else { v })
+}
+
+/// Seqs and durable_seq of an estimate(s) reply, by a scan (`"seq":` never matches
+/// `"durable_seq":`, whose key has `_` before `seq`).
+fn scan_estimates(text: &str, seqs: &mut Vec<i64>) -> Option<i64> {
+    seqs.clear();
+    let b = text.as_bytes();
+    for (i, _) in text.match_indices("\"seq\":") {
+        if let Some(v) = int_at(b, i + 6) {
+            seqs.push(v);
+        }
+    }
+    let d = text.rfind("\"durable_seq\":")?;
+    int_at(b, d + 14)
+}
+
+/// Handles one reply: pops the message it answers.
+fn on_reply(c: &Common, sx: &Stats, st: &mut Gw, text: &str, w: (Instant, Instant), seqs: &mut Vec<i64>) {
+    let now = Instant::now();
+    let in_window = now >= w.0 && now < w.1;
+    let after = now >= w.1;
+    const EST1: &str = r#"{"type":"estimate","#;
+    const ESTN: &str = r#"{"type":"estimates","#;
+    let mut durable = None;
+    let kind: String;
+    if text.starts_with(EST1) || text.starts_with(ESTN) {
+        durable = scan_estimates(text, seqs);
+        kind = "estimate".into();
+    } else {
+        let v: Value = match serde_json::from_str(text) {
+            Ok(v) => v,
+            Err(e) => {
+                st.unexpected += 1;
+                st.first_error.get_or_insert(format!("unparsable reply: {e}"));
+                return;
+            }
+        };
+        kind = v["type"].as_str().unwrap_or("").to_string();
+        match kind.as_str() {
+            "estimate" | "estimates" => {
+                seqs.clear();
+                if let Some(s) = v["seq"].as_i64() {
+                    seqs.push(s);
+                }
+                if let Some(a) = v["estimates"].as_array() {
+                    seqs.extend(a.iter().filter_map(|e| e["seq"].as_i64()));
+                }
+                durable = v["durable_seq"].as_i64();
+            }
+            "shed" => {
+                let Some((_, n)) = st.inflight.pop_front() else {
+                    st.unexpected += 1;
+                    return;
+                };
+                st.inflight_samples -= u64::from(n);
+                let k = v["samples"].as_u64().unwrap_or(u64::from(n));
+                if k != u64::from(n) {
+                    st.count_mismatch += 1;
+                }
+                st.shed += k;
+                if in_window {
+                    st.w_shed += k;
+                } else if after {
+                    st.late_shed += k;
+                }
+                *st.shed_reasons
+                    .entry(v["reason"].as_str().unwrap_or("").to_string())
+                    .or_default() += 1;
+                return;
+            }
+            "error" => {
+                if let Some((_, n)) = st.inflight.pop_front() {
+                    st.inflight_samples -= u64::from(n);
+                }
+                st.errors += 1;
+                if in_window {
+                    st.w_errors += 1;
+                }
+                st.first_error.get_or_insert(text.chars().take(300).collect());
+                return;
+            }
+            "closed" => {
+                st.closed = v["estimates"].as_i64();
+                return;
+            }
+            _ => {
+                st.unexpected += 1;
+                st.first_error.get_or_insert(text.chars().take(300).collect());
+                return;
+            }
+        }
+    }
+    debug_assert!(kind.starts_with("estimate"));
+    let Some((sent, n)) = st.inflight.pop_front() else {
+        st.unexpected += 1;
+        return;
+    };
+    st.inflight_samples -= u64::from(n);
+    let k = seqs.len() as u64;
+    if k != u64::from(n) {
+        st.count_mismatch += 1;
+    }
+    for &s in seqs.iter() {
+        if s != st.next_seq {
+            st.out_of_order += 1;
+        }
+        st.next_seq = s + 1;
+    }
+    st.answered += k;
+    if let Some(d) = durable {
+        st.newest_durable = st.newest_durable.max(d);
+    }
+    if in_window {
+        st.w_answered += k;
+        sx.lat.borrow_mut().record(now - sent);
+    } else if after {
+        st.late += k;
+    }
+    let _ = c;
+}
+
+fn disconnect_label(m: Option<Result<Message, tokio_tungstenite::tungstenite::Error>>) -> String {
+    match m {
+        Some(Ok(Message::Close(f))) => format!(
+            "close {}",
+            f.map(|f| u16::from(f.code)).unwrap_or(1005)
+        ),
+        Some(Err(tokio_tungstenite::tungstenite::Error::Io(e))) => format!("io {:?}", e.kind()),
+        Some(Err(e)) => format!("error {e}"),
+        None => "eof".into(),
+        Some(Ok(_)) => "other".into(),
+    }
+}
+
+/// Sends every message due by now (window permitting); false when the socket failed.
+async fn send_due(c: &Common, sx: &Stats, st: &mut Gw, ws: &mut Ws, start: Instant, w: (Instant, Instant)) -> bool {
+    let now = Instant::now();
+    if now < start {
+        return true;
+    }
+    let period = c.period().as_secs_f64();
+    let b = c.cfg.batch as u64;
+    // Messages scheduled before the end: start + m * period < w.1.
+    let last = if w.1 > start {
+        ((w.1 - start).as_secs_f64() / period).ceil() as u64
+    } else {
+        0
+    };
+    let due = (((now - start).as_secs_f64() / period) as u64 + 1).min(last);
+    let window = c.window_samples();
+    let mut any = false;
+    while st.next_msg < due {
+        let m = st.next_msg;
+        st.next_msg += 1;
+        let sched = start + Duration::from_secs_f64(m as f64 * period);
+        let in_window = sched >= w.0 && sched < w.1;
+        if in_window {
+            st.w_offered += b;
+        }
+        if st.inflight_samples + b > window {
+            st.held += b;
+            if in_window {
+                st.w_held += b;
+            }
+            continue;
+        }
+        let off = (st.g as u64 * 7) % c.trial.nframes();
+        let msg = c.trial.message(off, m * b, (m + 1) * b, b > 1);
+        if ws.feed(Message::Text(msg.into())).await.is_err() {
+            return false;
+        }
+        st.inflight.push_back((now, b as u32));
+        st.inflight_samples += b;
+        st.msgs_sent += 1;
+        st.samples_sent += b;
+        if in_window {
+            sx.send_lag.borrow_mut().record(now.saturating_duration_since(sched));
+        }
+        any = true;
+    }
+    !(any && ws.flush().await.is_err())
+}
+
+async fn gateway(c: Arc<Common>, sx: Rc<Stats>, g: usize) -> Gw {
+    let mut st = Gw {
+        g,
+        newest_durable: -1,
+        ..Gw::default()
+    };
+    let subject = c.subjects[g];
+    let open_by = Instant::now() + Duration::from_secs(60);
+    let mut ws = loop {
+        match open(&c, &mut st, subject).await {
+            Ok(ws) => {
+                c.opened_ok.fetch_add(1, Ordering::SeqCst);
+                break Some(ws);
+            }
+            Err((true, _)) if Instant::now() < open_by => {
+                sleep(Duration::from_millis(200 + (g % 50) as u64 * 4)).await;
+            }
+            Err((_, e)) => {
+                st.open_error = Some(e);
+                break None;
+            }
+        }
+    };
+    c.opened.fetch_add(1, Ordering::SeqCst);
+    let mut start_rx = c.start.clone();
+    let t0 = match start_rx.wait_for(|s| s.is_some()).await {
+        Ok(t) => t.expect("set"),
+        Err(_) => {
+            st.end = "no start".into();
+            return st;
+        }
+    };
+    let Some(ws) = ws.as_mut() else {
+        st.end = "not opened".into();
+        return st;
+    };
+    let period = c.period();
+    let n = c.cfg.gateways as f64;
+    let start = t0 + period.mul_f64(g as f64 / n);
+    let w = (
+        t0 + Duration::from_secs_f64(c.cfg.warmup_s),
+        t0 + Duration::from_secs_f64(c.cfg.duration_s),
+    );
+    let deadline = w.1 + Duration::from_secs_f64(c.cfg.drain_s);
+    let mut seqs = Vec::with_capacity(c.cfg.batch);
+    let mut tick = tokio::time::interval_at(start.into(), period);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {
+                if !send_due(&c, &sx, &mut st, ws, start, w).await {
+                    st.disconnect = Some("send failed".into());
+                    break;
+                }
+                if Instant::now() >= w.1 {
+                    break;
+                }
+            }
+            m = ws.next() => match m {
+                Some(Ok(Message::Text(t))) => on_reply(&c, &sx, &mut st, t.as_str(), w, &mut seqs),
+                Some(Ok(Message::Close(_))) | Some(Err(_)) | None => {
+                    st.disconnect = Some(disconnect_label(m));
+                    break;
+                }
+                Some(Ok(_)) => {}
+            }
+        }
+    }
+    if st.disconnect.is_none() {
+        // Close; what is in flight is answered before `closed`.
+        let sent = ws
+            .send(Message::Text(r#"{"type":"close"}"#.into()))
+            .await
+            .is_ok();
+        st.end = loop {
+            if !sent {
+                break "close not sent".into();
+            }
+            match tokio::time::timeout_at(deadline.into(), ws.next()).await {
+                Ok(Some(Ok(Message::Text(t)))) => {
+                    on_reply(&c, &sx, &mut st, t.as_str(), w, &mut seqs)
+                }
+                Ok(Some(Ok(Message::Close(f)))) => {
+                    let code = f.map(|f| u16::from(f.code)).unwrap_or(1005);
+                    break if st.closed.is_some() {
+                        format!("closed, close {code}")
+                    } else {
+                        format!("close {code} without closed")
+                    };
+                }
+                Ok(Some(Ok(_))) => {}
+                Ok(m @ (Some(Err(_)) | None)) => {
+                    break format!(
+                        "{} ({})",
+                        disconnect_label(m),
+                        if st.closed.is_some() { "after closed" } else { "before closed" }
+                    );
+                }
+                Err(_) => {
+                    break if st.closed.is_some() {
+                        "closed, no close frame by the deadline".into()
+                    } else {
+                        "no closed by the deadline".into()
+                    };
+                }
+            }
+        };
+    } else {
+        st.end = "disconnected".into();
+    }
+    st.unanswered_at_end = st.inflight_samples;
+    st
+}
+
+struct ThreadOut {
+    gws: Vec<Gw>,
+    lat: Hist,
+    send_lag: Hist,
+}
+
+fn generator_thread(c: Arc<Common>, k: usize) -> ThreadOut {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let local = tokio::task::LocalSet::new();
+    local.block_on(&rt, async move {
+        let sx = Rc::new(Stats {
+            lat: RefCell::new(Hist::new()),
+            send_lag: RefCell::new(Hist::new()),
+        });
+        let hs: Vec<_> = (k..c.cfg.gateways)
+            .step_by(c.cfg.threads)
+            .map(|g| tokio::task::spawn_local(gateway(c.clone(), sx.clone(), g)))
+            .collect();
+        let mut gws = Vec::with_capacity(hs.len());
+        for h in hs {
+            if let Ok(g) = h.await {
+                gws.push(g);
+            }
+        }
+        ThreadOut {
+            gws,
+            lat: sx.lat.borrow().clone(),
+            send_lag: sx.send_lag.borrow().clone(),
+        }
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// Durability: the only SQL that knows the estimates table's schema
+
+type Db = sqlx::sqlite::SqliteConnection;
+
+/// The stored seqs of one stream, ascending (duplicates included, if the schema allowed any).
+async fn stored_seqs(conn: &mut Db, stream_id: &str) -> Result<Vec<i64>, String> {
+    sqlx::query_scalar("SELECT seq FROM estimates WHERE stream_id = ? ORDER BY seq")
+        .bind(stream_id)
+        .fetch_all(conn)
+        .await
+        .map_err(|e| e.to_string())
+}
+
+/// Stored estimates, all streams.
+async fn stored_rows(conn: &mut Db) -> Result<i64, String> {
+    sqlx::query_scalar("SELECT COUNT(*) FROM estimates")
+        .fetch_one(conn)
+        .await
+        .map_err(|e| e.to_string())
+}
+
+/// Bytes of the estimates table and its indexes (SQLite's `dbstat`, where compiled in).
+async fn estimate_bytes(conn: &mut Db) -> Result<i64, String> {
+    sqlx::query_scalar(
+        "SELECT COALESCE(SUM(pgsize), 0) FROM dbstat WHERE name IN \
+         (SELECT name FROM sqlite_master WHERE tbl_name = 'estimates')",
+    )
+    .fetch_one(conn)
+    .await
+    .map_err(|e| e.to_string())
+}
+
+/// Main file + `-wal`, bytes.
+fn db_bytes(db: &Path) -> u64 {
+    let size = |p: &Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
+    let mut wal = db.as_os_str().to_owned();
+    wal.push("-wal");
+    size(db) + size(Path::new(&wal))
+}
+
+#[derive(Default)]
+struct Durability {
+    streams_checked: u64,
+    rows: i64,
+    expected: u64,
+    missing: u64,
+    duplicated: u64,
+    extra: u64,
+    streams_bad: u64,
+    examples: Vec<String>,
+    estimates_table_bytes: Option<i64>,
+    estimates_table_error: Option<String>,
+}
+
+async fn verify(db: &Path, gws: &[Gw]) -> Result<Durability, String> {
+    use sqlx::Connection;
+    let opts = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(db)
+        .read_only(true);
+    let mut conn = Db::connect_with(&opts)
+        .await
+        .map_err(|e| format!("{}: {e}", db.display()))?;
+    let mut d = Durability {
+        rows: stored_rows(&mut conn).await?,
+        ..Durability::default()
+    };
+    match estimate_bytes(&mut conn).await {
+        Ok(b) => d.estimates_table_bytes = Some(b),
+        Err(e) => d.estimates_table_error = Some(e),
+    }
+    for g in gws {
+        if g.stream_id.is_empty() {
+            continue;
+        }
+        d.streams_checked += 1;
+        let n = g.answered;
+        d.expected += n;
+        let mut seen = vec![0u32; n as usize];
+        let before = (d.missing, d.duplicated, d.extra);
+        for s in stored_seqs(&mut conn, &g.stream_id).await? {
+            if s < 0 || s as u64 >= n {
+                d.extra += 1;
+                continue;
+            }
+            seen[s as usize] += 1;
+            if seen[s as usize] > 1 {
+                d.duplicated += 1;
+            }
+        }
+        let missing = seen.iter().filter(|&&c| c == 0).count() as u64;
+        d.missing += missing;
+        if (d.missing, d.duplicated, d.extra) != before {
+            d.streams_bad += 1;
+            if d.examples.len() < 5 {
+                d.examples.push(format!(
+                    "gateway {} stream {}: answered {n}, missing {missing}, extra/duplicated {}",
+                    g.g,
+                    g.stream_id,
+                    (d.duplicated + d.extra) - (before.1 + before.2)
+                ));
+            }
+        }
+    }
+    let _ = conn.close().await;
+    Ok(d)
+}
+
+// ---------------------------------------------------------------------------------------------
+// One run of one target
+
+/// (process ticks, generator ticks, machine (busy, total), instant)
+type Snap = (Option<u64>, u64, Option<(u64, u64)>, Instant);
+
+fn snap(pid: u32) -> Snap {
+    (
+        proc_stats(&pid.to_string()).map(|s| s.1),
+        proc_stats("self").map(|s| s.1).unwrap_or(0),
+        machine_cpu(),
+        Instant::now(),
+    )
+}
+
+struct RunOut {
+    target: Target,
+    round: usize,
+    json: Value,
+    answered_s: f64,
+    p99_ms: f64,
+    row: Vec<String>,
+    durability_row: Option<Vec<String>>,
+}
+
+struct Paths {
+    bin: PathBuf,
+    out_dir: PathBuf,
+    stamp: u64,
+}
+
+fn f(v: f64, d: usize) -> String {
+    if v.is_finite() {
+        format!("{v:.d$}")
+    } else {
+        "-".into()
+    }
+}
+
+async fn run_target(
+    cfg: &Config,
+    target: Target,
+    round: usize,
+    base_trial: &Trial,
+    paths: &Paths,
+) -> Result<RunOut, String> {
+    let tag = format!("r{round}-{}", target.name());
+    let log = paths
+        .out_dir
+        .join(format!("{}-{}.log", paths.stamp, tag));
+    println!("\n== round {round}, {} ({} gateways x {} Hz, batch {}, {} s; log {})", target.name(),
+        cfg.gateways, cfg.rate_hz, cfg.batch, cfg.duration_s, log.display());
+    let trial = base_trial.fresh();
+    let mut db_dir = None;
+    let mut setup_json = Value::Null;
+    let mut admin = None;
+    let mut size_after_setup = None;
+    let (proc_, token, subjects) = match target {
+        Target::Peer => {
+            let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+            let mut cmd = Command::new(exe);
+            cmd.arg("--serve-peer")
+                .args(["--bind", &format!("127.0.0.1:{}", free_port())])
+                .args(["--devices", &trial.device_names().join(",")]);
+            let p = tokio::task::spawn_blocking(move || start_process(cmd, &log))
+                .await
+                .map_err(|e| e.to_string())??;
+            (p, None, (1..=cfg.gateways as i64).collect::<Vec<_>>())
+        }
+        Target::Posetrack => {
+            let dir = std::env::temp_dir().join(format!(
+                "posetrack-live-{}-{}-{tag}",
+                std::process::id(),
+                paths.stamp
+            ));
+            let _ = std::fs::remove_dir_all(&dir);
+            std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+            let db = dir.join("posetrack.db");
+            let (b, d, l) = (paths.bin.clone(), db.clone(), log.clone());
+            let bind = format!("127.0.0.1:{}", free_port());
+            let p = tokio::task::spawn_blocking(move || start_server(&b, &d, &bind, &l))
+                .await
+                .map_err(|e| e.to_string())??;
+            let a = p.token.clone().ok_or("the fresh database printed no admin token")?;
+            let base = format!("http://{}", p.addr);
+            let params = SetupParams {
+                subjects: cfg.gateways,
+                data: &cfg.data,
+                train: &cfg.train,
+                clusters: cfg.clusters,
+                restarts: cfg.restarts,
+                concurrency: cfg.setup_concurrency,
+                label: "live",
+            };
+            let su = setup(&params, &base, &a).await?;
+            println!(
+                "setup: {} subjects with a model each in {:.1} s (uploads {:.1} s, training {:.1} s more)",
+                su.subjects.len(),
+                su.total_s,
+                su.upload_s,
+                su.train_s
+            );
+            setup_json = json!({"seconds": su.total_s, "uploads_s": su.upload_s, "training_after_s": su.train_s});
+            size_after_setup = Some(db_bytes(&db));
+            admin = Some(a);
+            db_dir = Some((dir, db));
+            (p, Some(su.gateway_token), su.subjects)
+        }
+    };
+    let pid = proc_.child.id();
+    println!("{} listening on {} (pid {pid})", target.name(), proc_.addr);
+    let (start_tx, start_rx) = watch::channel(None);
+    let c = Arc::new(Common {
+        cfg: cfg.clone(),
+        trial,
+        ws_url: format!("ws://{}/api/v1/ws/gateway", proc_.addr),
+        token,
+        subjects,
+        opened: AtomicUsize::new(0),
+        opened_ok: AtomicUsize::new(0),
+        start: start_rx,
+    });
+    let threads: Vec<_> = (0..cfg.threads)
+        .map(|k| {
+            let c = c.clone();
+            std::thread::spawn(move || generator_thread(c, k))
+        })
+        .collect();
+    let ot = Instant::now();
+    while c.opened.load(Ordering::SeqCst) < cfg.gateways && ot.elapsed() < Duration::from_secs(90) {
+        sleep(Duration::from_millis(20)).await;
+    }
+    let open_s = ot.elapsed().as_secs_f64();
+    let t0 = Instant::now() + Duration::from_millis(500);
+    let _ = start_tx.send(Some(t0));
+    println!(
+        "{} of {} streams opened in {open_s:.2} s; schedule starts",
+        c.opened_ok.load(Ordering::SeqCst),
+        cfg.gateways
+    );
+    let w0 = t0 + Duration::from_secs_f64(cfg.warmup_s);
+    let w1 = t0 + Duration::from_secs_f64(cfg.duration_s);
+    tokio::time::sleep_until(w0.into()).await;
+    let s0 = snap(pid);
+    tokio::time::sleep_until(w1.into()).await;
+    let s1 = snap(pid);
+    let load1 = loadavg1();
+    let outs = tokio::task::spawn_blocking(move || {
+        threads
+            .into_iter()
+            .map(|h| h.join().map_err(|_| "a generator thread panicked".to_string()))
+            .collect::<Result<Vec<ThreadOut>, String>>()
+    })
+    .await
+    .map_err(|e| e.to_string())??;
+    let drain_s = (Instant::now() - w1).as_secs_f64();
+    let mut gws: Vec<Gw> = Vec::with_capacity(cfg.gateways);
+    let mut lat = Hist::new();
+    let mut send_lag = Hist::new();
+    for o in outs {
+        lat.merge(&o.lat);
+        send_lag.merge(&o.send_lag);
+        gws.extend(o.gws);
+    }
+    gws.sort_by_key(|g| g.g);
+
+    // The server's counters, then stop it.
+    let mut metrics_lines: Vec<String> = Vec::new();
+    let mut metrics_error = None;
+    if let Some(a) = &admin {
+        let r = reqwest::Client::new()
+            .get(format!("http://{}/metrics", proc_.addr))
+            .bearer_auth(a)
+            .timeout(Duration::from_secs(10))
+            .send()
+            .await;
+        match r {
+            Ok(r) => match r.text().await {
+                Ok(t) => {
+                    metrics_lines = t
+                        .lines()
+                        .filter(|l| {
+                            l.starts_with("posetrack_gateway_shed")
+                                || l.starts_with("posetrack_samples")
+                        })
+                        .map(str::to_string)
+                        .collect()
+                }
+                Err(e) => metrics_error = Some(e.to_string()),
+            },
+            Err(e) => metrics_error = Some(e.to_string()),
+        }
+    }
+    let (stop_status, stop_s) = tokio::task::spawn_blocking(move || stop_server(proc_))
+        .await
+        .map_err(|e| e.to_string())?;
+    println!("{} stopped with SIGTERM in {stop_s:.2} s ({stop_status})", target.name());
+
+    // Figures of the window.
+    let win_s = (s1.3 - s0.3).as_secs_f64();
+    let tck = clk_tck();
+    let sum = |f: &dyn Fn(&Gw) -> u64| gws.iter().map(f).sum::<u64>();
+    let offered = sum(&|g| g.w_offered);
+    let answered = sum(&|g| g.w_answered);
+    let shed = sum(&|g| g.w_shed);
+    let held = sum(&|g| g.w_held);
+    let answered_s = answered as f64 / win_s;
+    let srv_cpu_s = match (s0.0, s1.0) {
+        (Some(a), Some(b)) => Some(b.saturating_sub(a) as f64 / tck),
+        _ => None,
+    };
+    let srv_pct = srv_cpu_s.map(|s| s / win_s * 100.0).unwrap_or(f64::NAN);
+    let us_per_sample = match srv_cpu_s {
+        Some(s) if answered > 0 => s * 1e6 / answered as f64,
+        _ => f64::NAN,
+    };
+    let gen_pct = s1.1.saturating_sub(s0.1) as f64 / tck / win_s * 100.0;
+    let idle_pct = match (s0.2, s1.2) {
+        (Some((b0, t0)), Some((b1, t1))) if t1 > t0 => {
+            100.0 - (b1 - b0) as f64 / (t1 - t0) as f64 * 100.0
+        }
+        _ => f64::NAN,
+    };
+    let mut ends = BTreeMap::<String, u64>::new();
+    let mut disconnects = BTreeMap::<String, u64>::new();
+    let mut shed_reasons = BTreeMap::<String, u64>::new();
+    for g in &gws {
+        *ends.entry(g.end.clone()).or_default() += 1;
+        if let Some(d) = &g.disconnect {
+            *disconnects.entry(d.clone()).or_default() += 1;
+        }
+        for (k, v) in &g.shed_reasons {
+            *shed_reasons.entry(k.clone()).or_default() += v;
+        }
+    }
+    let open_errors: Vec<String> = gws
+        .iter()
+        .filter_map(|g| g.open_error.as_ref().map(|e| format!("gateway {}: {e}", g.g)))
+        .take(5)
+        .collect();
+    let first_errors: Vec<String> = gws
+        .iter()
+        .filter_map(|g| g.first_error.clone())
+        .take(5)
+        .collect();
+    let durable_caught_up = gws
+        .iter()
+        .filter(|g| !g.stream_id.is_empty() && g.newest_durable + 1 == g.answered as i64)
+        .count();
+
+    // Durability.
+    let mut dur_json = Value::Null;
+    let mut durability_row = None;
+    if let Some((dir, db)) = &db_dir {
+        let bytes = db_bytes(db);
+        let vt = Instant::now();
+        let v = verify(db, &gws).await;
+        let verify_s = vt.elapsed().as_secs_f64();
+        dur_json = match &v {
+            Ok(d) => {
+                let per = |b: f64| {
+                    if d.rows > 0 {
+                        b / d.rows as f64
+                    } else {
+                        f64::NAN
+                    }
+                };
+                let mb_total = per(bytes as f64);
+                let mb_growth = per(bytes.saturating_sub(size_after_setup.unwrap_or(0)) as f64);
+                let mb_table = d.estimates_table_bytes.map(|b| per(b as f64));
+                durability_row = Some(vec![
+                    round.to_string(),
+                    d.streams_checked.to_string(),
+                    d.rows.to_string(),
+                    d.expected.to_string(),
+                    d.missing.to_string(),
+                    d.duplicated.to_string(),
+                    d.extra.to_string(),
+                    f(mb_total, 1),
+                    f(mb_growth, 1),
+                    mb_table.map(|m| f(m, 1)).unwrap_or("-".into()),
+                ]);
+                json!({
+                    "streams_checked": d.streams_checked, "rows_in_db": d.rows,
+                    "expected_rows": d.expected, "missing": d.missing, "duplicated": d.duplicated,
+                    "extra_beyond_answered": d.extra, "streams_with_problems": d.streams_bad,
+                    "examples": d.examples, "seconds": verify_s,
+                    "db_bytes_main_plus_wal": bytes, "db_bytes_after_setup": size_after_setup,
+                    "mb_per_million_estimates_whole_file": mb_total,
+                    "mb_per_million_estimates_growth_since_setup": mb_growth,
+                    "mb_per_million_estimates_table_and_indexes": mb_table,
+                    "estimates_table_bytes": d.estimates_table_bytes,
+                    "dbstat_error": d.estimates_table_error,
+                })
+            }
+            Err(e) => json!({"error": e}),
+        };
+        if !cfg.keep_db {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+    }
+
+    let p = |q: f64| lat.pct_ms(q);
+    let json = json!({
+        "round": round, "target": target.name(),
+        "gateways": cfg.gateways, "rate_hz": cfg.rate_hz, "batch": cfg.batch,
+        "setup": setup_json,
+        "streams_opened": c.opened_ok.load(Ordering::SeqCst), "open_s": open_s,
+        "open_errors": open_errors,
+        "window_s": win_s,
+        "offered_per_s": offered as f64 / win_s,
+        "answered_per_s": answered_s,
+        "shed_per_s": shed as f64 / win_s,
+        "held_in_window": held,
+        "errors_in_window": sum(&|g| g.w_errors),
+        "latency_send_to_reply_ms": lat.json(),
+        "generator_send_lag_ms": send_lag.json(),
+        "server_cpu_pct": srv_pct,
+        "server_cpu_us_per_answered_sample": us_per_sample,
+        "generator_cpu_pct": gen_pct,
+        "machine_idle_pct": idle_pct,
+        "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+        "loadavg_1m_at_end": load1,
+        "totals": {
+            "messages_sent": sum(&|g| g.msgs_sent), "samples_sent": sum(&|g| g.samples_sent),
+            "answered": sum(&|g| g.answered), "shed": sum(&|g| g.shed), "held": sum(&|g| g.held),
+            "errors": sum(&|g| g.errors), "late_answered": sum(&|g| g.late),
+            "late_shed": sum(&|g| g.late_shed),
+            "unanswered_at_end": sum(&|g| g.unanswered_at_end),
+            "count_mismatch": sum(&|g| g.count_mismatch), "unexpected": sum(&|g| g.unexpected),
+            "out_of_order": sum(&|g| g.out_of_order),
+            "streams_durable_seq_caught_up": durable_caught_up,
+        },
+        "first_errors": first_errors,
+        "shed_reasons": shed_reasons,
+        "drain_s": drain_s,
+        "ends": ends,
+        "disconnects": disconnects,
+        "stop": {"status": stop_status, "seconds": stop_s},
+        "metrics": metrics_lines, "metrics_error": metrics_error,
+        "durability": dur_json,
+    });
+    println!(
+        "window {win_s:.1} s: offered {:.0}/s, answered {answered_s:.0}/s, shed {:.0}/s, held {held}; latency {}",
+        offered as f64 / win_s,
+        shed as f64 / win_s,
+        lat.line()
+    );
+    println!(
+        "generator send lag {}; late {}, unanswered at end {}; ends {}",
+        send_lag.line(),
+        json["totals"]["late_answered"],
+        json["totals"]["unanswered_at_end"],
+        serde_json::to_string(&json["ends"]).unwrap_or_default()
+    );
+    if !metrics_lines.is_empty() {
+        println!("metrics: {}", metrics_lines.join("; "));
+    }
+    if !dur_json.is_null() {
+        println!("durability: {}", serde_json::to_string(&dur_json).unwrap_or_default());
+    }
+    let row = vec![
+        round.to_string(),
+        target.name().into(),
+        cfg.gateways.to_string(),
+        f(cfg.rate_hz, 0),
+        cfg.batch.to_string(),
+        f(offered as f64 / win_s, 0),
+        f(answered_s, 0),
+        f(shed as f64 / win_s, 0),
+        held.to_string(),
+        f(p(50.0), 2),
+        f(p(95.0), 2),
+        f(p(99.0), 2),
+        f(lat.max_us as f64 / 1000.0, 1),
+        f(srv_pct, 0),
+        f(us_per_sample, 1),
+        f(gen_pct, 0),
+        f(idle_pct, 0),
+    ];
+    Ok(RunOut {
+        target,
+        round,
+        json,
+        answered_s,
+        p99_ms: p(99.0),
+        row,
+        durability_row,
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// The rounds and the report
+
+fn table(head: &[&str], rows: &[Vec<String>]) -> String {
+    let mut s = format!("| {} |\n|{}|\n", head.join(" | "), vec!["---"; head.len()].join("|"));
+    for r in rows {
+        s.push_str(&format!("| {} |\n", r.join(" | ")));
+    }
+    s
+}
+
+async fn run(cfg: Config) -> Result<(), String> {
+    let (nofile, nofile_max) = raise_nofile();
+    println!("open-files limit: {nofile} (hard {nofile_max})");
+    if (nofile as usize) < 2 * cfg.gateways + 64 {
+        println!("warning: the open-files limit is low for this many sockets; try ulimit -n 8192");
+    }
+    let bin = if cfg.targets.contains(&Target::Posetrack) {
+        server_binary()?
+    } else {
+        PathBuf::new()
+    };
+    let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let out_dir = std::env::var_os("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| manifest.join("target"))
+        .join("live");
+    std::fs::create_dir_all(&out_dir).map_err(|e| e.to_string())?;
+    let stamp = unix_now();
+    let trial = Trial::load(&cfg.data, &cfg.replay)?;
+    let paths = Paths {
+        bin,
+        out_dir: out_dir.clone(),
+        stamp,
+    };
+    let mut runs: Vec<RunOut> = Vec::new();
+    let mut failures: Vec<Value> = Vec::new();
+    for round in 1..=cfg.rounds {
+        for &t in &cfg.targets {
+            match run_target(&cfg, t, round, &trial, &paths).await {
+                Ok(r) => runs.push(r),
+                Err(e) => {
+                    println!("round {round}, {}: FAILED: {e}", t.name());
+                    failures.push(json!({"round": round, "target": t.name(), "error": e}));
+                }
+            }
+        }
+    }
+    // Ratios against the peer of the same round.
+    let mut ratios: BTreeMap<usize, (f64, f64)> = BTreeMap::new();
+    for r in runs.iter().filter(|r| r.target == Target::Peer) {
+        ratios.insert(r.round, (r.answered_s, r.p99_ms));
+    }
+    let mut rows = Vec::new();
+    let mut drows = Vec::new();
+    let mut jruns = Vec::new();
+    for r in &mut runs {
+        let (ra, rp) = match (r.target, ratios.get(&r.round)) {
+            (Target::Posetrack, Some(&(a, p))) => (r.answered_s / a, r.p99_ms / p),
+            _ => (f64::NAN, f64::NAN),
+        };
+        r.row.push(f(ra, 3));
+        r.row.push(f(rp, 2));
+        r.json["answered_vs_peer"] = json!(ra);
+        r.json["p99_vs_peer"] = json!(rp);
+        rows.push(r.row.clone());
+        if let Some(d) = &r.durability_row {
+            drows.push(d.clone());
+        }
+        jruns.push(r.json.clone());
+    }
+    let t1 = table(
+        &[
+            "round", "target", "N", "rate Hz", "batch", "offered/s", "answered/s", "shed/s",
+            "held", "p50 ms", "p95 ms", "p99 ms", "max ms", "server CPU %", "µs/sample",
+            "generator CPU %", "machine idle %", "answered vs peer", "p99 vs peer",
+        ],
+        &rows,
+    );
+    let t2 = table(
+        &[
+            "round", "streams checked", "rows", "answered", "missing", "duplicated", "extra",
+            "MB/M (file)", "MB/M (growth)", "MB/M (estimates + indexes)",
+        ],
+        &drows,
+    );
+    let out = cfg
+        .out
+        .clone()
+        .unwrap_or_else(|| out_dir.join(format!("live-{stamp}.json")));
+    let j = json!({
+        "config": {
+            "gateways": cfg.gateways, "rate_hz": cfg.rate_hz, "batch": cfg.batch,
+            "duration_s": cfg.duration_s, "warmup_s": cfg.warmup_s, "rounds": cfg.rounds,
+            "targets": cfg.targets.iter().map(|t| t.name()).collect::<Vec<_>>(),
+            "threads": cfg.threads, "window_s": cfg.window_s, "drain_s": cfg.drain_s,
+            "train": cfg.train, "replay": cfg.replay, "clusters": cfg.clusters,
+            "kmeans_restarts": cfg.restarts,
+        },
+        "machine": {
+            "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+            "model": std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|c| c.lines()
+                .find_map(|l| l.strip_prefix("model name").map(|m| m.trim_start_matches([' ', '\t', ':']).to_string()))),
+        },
+        "runs": jruns,
+        "failures": failures,
+        "table_markdown": t1,
+        "durability_markdown": t2,
+    });
+    if let Some(d) = out.parent() {
+        let _ = std::fs::create_dir_all(d);
+    }
+    std::fs::write(&out, serde_json::to_string_pretty(&j).map_err(|e| e.to_string())?)
+        .map_err(|e| format!("{}: {e}", out.display()))?;
+    println!("\n==== live report ====\n");
+    print!("{t1}");
+    if !drows.is_empty() {
+        println!("\nDurability (posetrack; MB per million estimates: whole file main + -wal, its growth since the setup, the estimates table with its indexes):\n");
+        print!("{t2}");
+    }
+    println!("\nsummary written to {}", out.display());
+    if failures.is_empty() {
+        Ok(())
+    } else {
+        Err(format!("{} run(s) failed", failures.len()))
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.iter().any(|a| a == "--serve-peer") {
+        if let Err(e) = serve_peer(args) {
+            eprintln!("peer: {e}");
+            std::process::exit(1);
+        }
+        return;
+    }
+    let cfg = match parse_args(args) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("{e}");
+            std::process::exit(2);
+        }
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    if let Err(e) = rt.block_on(run(cfg)) {
+        eprintln!("live: {e}");
+        std::process::exit(1);
+    }
+}
