@@ -100,7 +100,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::rc::Rc;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 use support::{
     Hist, SetupParams, Trial, clk_tck, free_port, loadavg1, machine_cpu, proc_stats, raise_nofile,
@@ -297,7 +297,10 @@ fn serve_peer(args: Vec<String>) -> Result<(), String> {
             };
             let _ = sock.set_nodelay(true);
             n += 1;
-            let id = format!("peer-{:012x}-{n}", salt.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 16);
+            let id = format!(
+                "peer-{:012x}-{n}",
+                salt.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 16
+            );
             tokio::spawn(peer_conn(sock, devices.clone(), id));
         }
     })
@@ -351,7 +354,9 @@ async fn peer_conn(sock: tokio::net::TcpStream, devices: Arc<Vec<String>>, strea
                 })
             }
             (false, _) => {
-                let _ = ws.close(Some(protocol("the first message must be open"))).await;
+                let _ = ws
+                    .close(Some(protocol("the first message must be open")))
+                    .await;
                 closing = true;
                 continue;
             }
@@ -533,7 +538,10 @@ async fn open(c: &Common, st: &mut Gw, subject: i64) -> Result<Ws, (bool, String
                     return Err((false, format!("expected opened, got {t}")));
                 }
                 if v["next_seq"].as_i64() != Some(0) {
-                    return Err((false, format!("a new stream with next_seq {}", v["next_seq"])));
+                    return Err((
+                        false,
+                        format!("a new stream with next_seq {}", v["next_seq"]),
+                    ));
                 }
                 let devices: Vec<String> = v["devices"]
                     .as_array()
@@ -598,13 +606,20 @@ fn scan_estimates(text: &str, seqs: &mut Vec<i64>) -> Option<i64> {
 }
 
 /// Handles one reply: pops the message it answers.
-fn on_reply(c: &Common, sx: &Stats, st: &mut Gw, text: &str, w: (Instant, Instant), seqs: &mut Vec<i64>) {
+fn on_reply(
+    c: &Common,
+    sx: &Stats,
+    st: &mut Gw,
+    text: &str,
+    w: (Instant, Instant),
+    seqs: &mut Vec<i64>,
+) {
     let now = Instant::now();
     let in_window = now >= w.0 && now < w.1;
     let after = now >= w.1;
     const EST1: &str = r#"{"type":"estimate","#;
     const ESTN: &str = r#"{"type":"estimates","#;
-    let mut durable = None;
+    let durable;
     let kind: String;
     if text.starts_with(EST1) || text.starts_with(ESTN) {
         durable = scan_estimates(text, seqs);
@@ -614,7 +629,8 @@ fn on_reply(c: &Common, sx: &Stats, st: &mut Gw, text: &str, w: (Instant, Instan
             Ok(v) => v,
             Err(e) => {
                 st.unexpected += 1;
-                st.first_error.get_or_insert(format!("unparsable reply: {e}"));
+                st.first_error
+                    .get_or_insert(format!("unparsable reply: {e}"));
                 return;
             }
         };
@@ -659,7 +675,8 @@ fn on_reply(c: &Common, sx: &Stats, st: &mut Gw, text: &str, w: (Instant, Instan
                 if in_window {
                     st.w_errors += 1;
                 }
-                st.first_error.get_or_insert(text.chars().take(300).collect());
+                st.first_error
+                    .get_or_insert(text.chars().take(300).collect());
                 return;
             }
             "closed" => {
@@ -668,7 +685,8 @@ fn on_reply(c: &Common, sx: &Stats, st: &mut Gw, text: &str, w: (Instant, Instan
             }
             _ => {
                 st.unexpected += 1;
-                st.first_error.get_or_insert(text.chars().take(300).collect());
+                st.first_error
+                    .get_or_insert(text.chars().take(300).collect());
                 return;
             }
         }
@@ -704,10 +722,9 @@ fn on_reply(c: &Common, sx: &Stats, st: &mut Gw, text: &str, w: (Instant, Instan
 
 fn disconnect_label(m: Option<Result<Message, tokio_tungstenite::tungstenite::Error>>) -> String {
     match m {
-        Some(Ok(Message::Close(f))) => format!(
-            "close {}",
-            f.map(|f| u16::from(f.code)).unwrap_or(1005)
-        ),
+        Some(Ok(Message::Close(f))) => {
+            format!("close {}", f.map(|f| u16::from(f.code)).unwrap_or(1005))
+        }
         Some(Err(tokio_tungstenite::tungstenite::Error::Io(e))) => format!("io {:?}", e.kind()),
         Some(Err(e)) => format!("error {e}"),
         None => "eof".into(),
@@ -716,7 +733,14 @@ fn disconnect_label(m: Option<Result<Message, tokio_tungstenite::tungstenite::Er
 }
 
 /// Sends every message due by now (window permitting); false when the socket failed.
-async fn send_due(c: &Common, sx: &Stats, st: &mut Gw, ws: &mut Ws, start: Instant, w: (Instant, Instant)) -> bool {
+async fn send_due(
+    c: &Common,
+    sx: &Stats,
+    st: &mut Gw,
+    ws: &mut Ws,
+    start: Instant,
+    w: (Instant, Instant),
+) -> bool {
     let now = Instant::now();
     if now < start {
         return true;
@@ -757,7 +781,9 @@ async fn send_due(c: &Common, sx: &Stats, st: &mut Gw, ws: &mut Ws, start: Insta
         st.msgs_sent += 1;
         st.samples_sent += b;
         if in_window {
-            sx.send_lag.borrow_mut().record(now.saturating_duration_since(sched));
+            sx.send_lag
+                .borrow_mut()
+                .record(now.saturating_duration_since(sched));
         }
         any = true;
     }
@@ -859,7 +885,11 @@ async fn gateway(c: Arc<Common>, sx: Rc<Stats>, g: usize) -> Gw {
                     break format!(
                         "{} ({})",
                         disconnect_label(m),
-                        if st.closed.is_some() { "after closed" } else { "before closed" }
+                        if st.closed.is_some() {
+                            "after closed"
+                        } else {
+                            "before closed"
+                        }
                     );
                 }
                 Err(_) => {
@@ -1068,11 +1098,16 @@ async fn run_target(
     paths: &Paths,
 ) -> Result<RunOut, String> {
     let tag = format!("r{round}-{}", target.name());
-    let log = paths
-        .out_dir
-        .join(format!("{}-{}.log", paths.stamp, tag));
-    println!("\n== round {round}, {} ({} gateways x {} Hz, batch {}, {} s; log {})", target.name(),
-        cfg.gateways, cfg.rate_hz, cfg.batch, cfg.duration_s, log.display());
+    let log = paths.out_dir.join(format!("{}-{}.log", paths.stamp, tag));
+    println!(
+        "\n== round {round}, {} ({} gateways x {} Hz, batch {}, {} s; log {})",
+        target.name(),
+        cfg.gateways,
+        cfg.rate_hz,
+        cfg.batch,
+        cfg.duration_s,
+        log.display()
+    );
     let trial = base_trial.fresh();
     let mut db_dir = None;
     let mut setup_json = Value::Null;
@@ -1104,7 +1139,10 @@ async fn run_target(
             let p = tokio::task::spawn_blocking(move || start_server(&b, &d, &bind, &l))
                 .await
                 .map_err(|e| e.to_string())??;
-            let a = p.token.clone().ok_or("the fresh database printed no admin token")?;
+            let a = p
+                .token
+                .clone()
+                .ok_or("the fresh database printed no admin token")?;
             let base = format!("http://{}", p.addr);
             let params = SetupParams {
                 subjects: cfg.gateways,
@@ -1171,7 +1209,10 @@ async fn run_target(
     let outs = tokio::task::spawn_blocking(move || {
         threads
             .into_iter()
-            .map(|h| h.join().map_err(|_| "a generator thread panicked".to_string()))
+            .map(|h| {
+                h.join()
+                    .map_err(|_| "a generator thread panicked".to_string())
+            })
             .collect::<Result<Vec<ThreadOut>, String>>()
     })
     .await
@@ -1217,7 +1258,10 @@ async fn run_target(
     let (stop_status, stop_s) = tokio::task::spawn_blocking(move || stop_server(proc_))
         .await
         .map_err(|e| e.to_string())?;
-    println!("{} stopped with SIGTERM in {stop_s:.2} s ({stop_status})", target.name());
+    println!(
+        "{} stopped with SIGTERM in {stop_s:.2} s ({stop_status})",
+        target.name()
+    );
 
     // Figures of the window.
     let win_s = (s1.3 - s0.3).as_secs_f64();
@@ -1258,7 +1302,11 @@ async fn run_target(
     }
     let open_errors: Vec<String> = gws
         .iter()
-        .filter_map(|g| g.open_error.as_ref().map(|e| format!("gateway {}: {e}", g.g)))
+        .filter_map(|g| {
+            g.open_error
+                .as_ref()
+                .map(|e| format!("gateway {}: {e}", g.g))
+        })
         .take(5)
         .collect();
     let first_errors: Vec<String> = gws
@@ -1380,7 +1428,10 @@ async fn run_target(
         println!("metrics: {}", metrics_lines.join("; "));
     }
     if !dur_json.is_null() {
-        println!("durability: {}", serde_json::to_string(&dur_json).unwrap_or_default());
+        println!(
+            "durability: {}",
+            serde_json::to_string(&dur_json).unwrap_or_default()
+        );
     }
     let row = vec![
         round.to_string(),
@@ -1416,7 +1467,11 @@ async fn run_target(
 // The rounds and the report
 
 fn table(head: &[&str], rows: &[Vec<String>]) -> String {
-    let mut s = format!("| {} |\n|{}|\n", head.join(" | "), vec!["---"; head.len()].join("|"));
+    let mut s = format!(
+        "| {} |\n|{}|\n",
+        head.join(" | "),
+        vec!["---"; head.len()].join("|")
+    );
     for r in rows {
         s.push_str(&format!("| {} |\n", r.join(" | ")));
     }
@@ -1485,16 +1540,40 @@ async fn run(cfg: Config) -> Result<(), String> {
     }
     let t1 = table(
         &[
-            "round", "target", "N", "rate Hz", "batch", "offered/s", "answered/s", "shed/s",
-            "held", "p50 ms", "p95 ms", "p99 ms", "max ms", "server CPU %", "µs/sample",
-            "generator CPU %", "machine idle %", "answered vs peer", "p99 vs peer",
+            "round",
+            "target",
+            "N",
+            "rate Hz",
+            "batch",
+            "offered/s",
+            "answered/s",
+            "shed/s",
+            "held",
+            "p50 ms",
+            "p95 ms",
+            "p99 ms",
+            "max ms",
+            "server CPU %",
+            "µs/sample",
+            "generator CPU %",
+            "machine idle %",
+            "answered vs peer",
+            "p99 vs peer",
         ],
         &rows,
     );
     let t2 = table(
         &[
-            "round", "streams checked", "rows", "answered", "missing", "duplicated", "extra",
-            "MB/M (file)", "MB/M (growth)", "MB/M (estimates + indexes)",
+            "round",
+            "streams checked",
+            "rows",
+            "answered",
+            "missing",
+            "duplicated",
+            "extra",
+            "MB/M (file)",
+            "MB/M (growth)",
+            "MB/M (estimates + indexes)",
         ],
         &drows,
     );
@@ -1524,12 +1603,17 @@ async fn run(cfg: Config) -> Result<(), String> {
     if let Some(d) = out.parent() {
         let _ = std::fs::create_dir_all(d);
     }
-    std::fs::write(&out, serde_json::to_string_pretty(&j).map_err(|e| e.to_string())?)
-        .map_err(|e| format!("{}: {e}", out.display()))?;
+    std::fs::write(
+        &out,
+        serde_json::to_string_pretty(&j).map_err(|e| e.to_string())?,
+    )
+    .map_err(|e| format!("{}: {e}", out.display()))?;
     println!("\n==== live report ====\n");
     print!("{t1}");
     if !drows.is_empty() {
-        println!("\nDurability (posetrack; MB per million estimates: whole file main + -wal, its growth since the setup, the estimates table with its indexes):\n");
+        println!(
+            "\nDurability (posetrack; MB per million estimates: whole file main + -wal, its growth since the setup, the estimates table with its indexes):\n"
+        );
         print!("{t2}");
     }
     println!("\nsummary written to {}", out.display());

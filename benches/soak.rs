@@ -45,25 +45,19 @@ mod support;
 
 use futures_util::stream::{SplitSink, SplitStream};
 use futures_util::{SinkExt, StreamExt};
-use posetrack::core::sensors::NoisePreset;
-use posetrack::core::session::CaptureSession;
-use posetrack::protocols::{LoadOptions, load_session};
 use serde::Deserialize;
 use serde_json::{Value, json};
 use std::cell::{Cell, RefCell};
 use std::collections::{BTreeMap, VecDeque};
-use std::fmt::Write as _;
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::rc::Rc;
-use std::time::{Duration, Instant, SystemTime};
-use tokio::time::sleep;
-use tokio_tungstenite::tungstenite::Message;
+use std::time::{Duration, Instant};
 use support::{
     Hist, SetupOut, SetupParams, Trial, clk_tck, free_port, loadavg1, machine_cpu, proc_stats,
     raise_nofile, server_binary, setup, start_server, stop_server, unix_now,
 };
+use tokio::time::sleep;
+use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 type Ws =

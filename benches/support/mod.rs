@@ -589,7 +589,11 @@ impl Trial {
 
     /// The trial's device names in its own order.
     pub fn device_names(&self) -> Vec<String> {
-        self.session.devices.iter().map(|d| d.name.clone()).collect()
+        self.session
+            .devices
+            .iter()
+            .map(|d| d.name.clone())
+            .collect()
     }
 
     /// Builds the per-frame JSON for this device order, or checks that it is the order already
@@ -682,4 +686,3 @@ impl Trial {
         m
     }
 }
-
