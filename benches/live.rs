@@ -56,8 +56,9 @@
 //! **The load generator.** Every gateway connects (TCP_NODELAY), sends `open` (initial_position
 //! [0,0,1], heading 0) and waits for `opened`; once all have (at most 90 s), the schedule starts
 //! at t0: gateway g sends message m at t0 + period * (g/N + m), open loop, pre-built strings (the
-//! per-frame JSON of the trial built once; no serde on the send path). Every reply answers exactly
-//! one sent message, in order: each gateway keeps a FIFO of (send instant, samples); an
+//! per-frame JSON of the trial built once; no serde on the send path). The client sockets have
+//! TCP_NODELAY and a 16 KiB tungstenite read buffer instead of 128 KiB (`client_config`: every read
+//! zero-fills that buffer). Every reply answers exactly one sent message, in order: each gateway keeps a FIFO of (send instant, samples); an
 //! `estimate`/`estimates` reply pops one entry and its latency is now - send instant; a `shed`
 //! reply (`{"type":"shed","samples":n,"reason":...,"retry_after_ms":m}`: the service refused the
 //! message under overload; its samples got no seq) pops one entry and counts its samples as shed
@@ -492,6 +493,14 @@ struct Gw {
 type Ws =
     tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
+/// The generator's socket settings: tungstenite's defaults but a 16 KiB read buffer. Every
+/// read zero-fills the buffer's free capacity up to `read_buffer_size` (128 KiB by default), and
+/// with one small reply per read that memset was the generator's top symbol in `perf` (about 8 %
+/// of the process). Only the generator's side: the peer (and the service) keep the defaults.
+fn client_config() -> tokio_tungstenite::tungstenite::protocol::WebSocketConfig {
+    tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default().read_buffer_size(16 * 1024)
+}
+
 async fn connect(c: &Common) -> Result<Ws, String> {
     let mut req = c
         .ws_url
@@ -506,7 +515,7 @@ async fn connect(c: &Common) -> Result<Ws, String> {
     }
     match tokio::time::timeout(
         Duration::from_secs(10),
-        tokio_tungstenite::connect_async_with_config(req, None, true),
+        tokio_tungstenite::connect_async_with_config(req, Some(client_config()), true),
     )
     .await
     {
