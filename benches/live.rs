@@ -229,7 +229,8 @@ fn parse_args(args: Vec<String>) -> Result<Config, String> {
         || !positive(c.rate_hz)
         || !positive(c.duration_s)
         || !positive(c.window_s)
-        || !(c.drain_s >= 0.0)
+        || c.drain_s.is_nan()
+        || c.drain_s < 0.0
     {
         return Err(
             "--gateways, --batch, --rounds, --threads, --rate-hz, --duration-s and --window-s \
@@ -237,7 +238,7 @@ fn parse_args(args: Vec<String>) -> Result<Config, String> {
                 .into(),
         );
     }
-    if !(c.warmup_s >= 0.0 && c.warmup_s < c.duration_s) {
+    if !(0.0..c.duration_s).contains(&c.warmup_s) {
         return Err("--warmup-s must lie in [0, --duration-s)".into());
     }
     Ok(c)
@@ -285,7 +286,7 @@ fn serve_peer(args: Vec<String>) -> Result<(), String> {
             let _ = out.flush();
         }
         let devices = Arc::new(devices);
-        let salt = unix_now() ^ u64::from(std::process::id()) << 20;
+        let salt = unix_now() ^ (u64::from(std::process::id()) << 20);
         let mut n: u64 = 0;
         loop {
             let (sock, _) = match l.accept().await {
@@ -615,14 +616,7 @@ fn scan_estimates(text: &str, seqs: &mut Vec<i64>) -> Option<i64> {
 }
 
 /// Handles one reply: pops the message it answers.
-fn on_reply(
-    c: &Common,
-    sx: &Stats,
-    st: &mut Gw,
-    text: &str,
-    w: (Instant, Instant),
-    seqs: &mut Vec<i64>,
-) {
+fn on_reply(sx: &Stats, st: &mut Gw, text: &str, w: (Instant, Instant), seqs: &mut Vec<i64>) {
     let now = Instant::now();
     let in_window = now >= w.0 && now < w.1;
     let after = now >= w.1;
@@ -726,7 +720,6 @@ fn on_reply(
     } else if after {
         st.late += k;
     }
-    let _ = c;
 }
 
 fn disconnect_label(m: Option<Result<Message, tokio_tungstenite::tungstenite::Error>>) -> String {
@@ -858,7 +851,7 @@ async fn gateway(c: Arc<Common>, sx: Rc<Stats>, g: usize) -> Gw {
                 }
             }
             m = ws.next() => match m {
-                Some(Ok(Message::Text(t))) => on_reply(&c, &sx, &mut st, t.as_str(), w, &mut seqs),
+                Some(Ok(Message::Text(t))) => on_reply(&sx, &mut st, t.as_str(), w, &mut seqs),
                 Some(Ok(Message::Close(_))) | Some(Err(_)) | None => {
                     st.disconnect = Some(disconnect_label(m));
                     break;
@@ -878,9 +871,7 @@ async fn gateway(c: Arc<Common>, sx: Rc<Stats>, g: usize) -> Gw {
                 break "close not sent".into();
             }
             match tokio::time::timeout_at(deadline.into(), ws.next()).await {
-                Ok(Some(Ok(Message::Text(t)))) => {
-                    on_reply(&c, &sx, &mut st, t.as_str(), w, &mut seqs)
-                }
+                Ok(Some(Ok(Message::Text(t)))) => on_reply(&sx, &mut st, t.as_str(), w, &mut seqs),
                 Ok(Some(Ok(Message::Close(f)))) => {
                     let code = f.map(|f| u16::from(f.code)).unwrap_or(1005);
                     break if st.closed.is_some() {
