@@ -950,16 +950,21 @@ type Db = sqlx::sqlite::SqliteConnection;
 
 /// The stored seqs of one stream, ascending (duplicates included, if the schema allowed any).
 async fn stored_seqs(conn: &mut Db, stream_id: &str) -> Result<Vec<i64>, String> {
-    sqlx::query_scalar("SELECT seq FROM estimates WHERE stream_id = ? ORDER BY seq")
-        .bind(stream_id)
-        .fetch_all(conn)
-        .await
-        .map_err(|e| e.to_string())
+    // Blocks of consecutive seqs (schema 3): each (first_seq, n) stands for n seqs.
+    let blocks: Vec<(i64, i64)> = sqlx::query_as(
+        "SELECT b.first_seq, b.n FROM estimate_blocks b JOIN streams s ON s.num = b.stream \
+         WHERE s.id = ? ORDER BY b.first_seq",
+    )
+    .bind(stream_id)
+    .fetch_all(conn)
+    .await
+    .map_err(|e| e.to_string())?;
+    Ok(blocks.iter().flat_map(|&(f, n)| f..f + n).collect())
 }
 
 /// Stored estimates, all streams.
 async fn stored_rows(conn: &mut Db) -> Result<i64, String> {
-    sqlx::query_scalar("SELECT COUNT(*) FROM estimates")
+    sqlx::query_scalar("SELECT COALESCE(SUM(n), 0) FROM estimate_blocks")
         .fetch_one(conn)
         .await
         .map_err(|e| e.to_string())
@@ -969,7 +974,7 @@ async fn stored_rows(conn: &mut Db) -> Result<i64, String> {
 async fn estimate_bytes(conn: &mut Db) -> Result<i64, String> {
     sqlx::query_scalar(
         "SELECT COALESCE(SUM(pgsize), 0) FROM dbstat WHERE name IN \
-         (SELECT name FROM sqlite_master WHERE tbl_name = 'estimates')",
+         (SELECT name FROM sqlite_master WHERE tbl_name = 'estimate_blocks')",
     )
     .fetch_one(conn)
     .await

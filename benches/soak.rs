@@ -920,7 +920,7 @@ async fn verify(db: &Path, gws: &[Gw], trial: &Trial) -> Result<Verify, String> 
         .await
         .map_err(|e| format!("{}: {e}", db.display()))?;
     let mut v = Verify {
-        rows_in_db: sqlx::query_scalar("SELECT COUNT(*) FROM estimates")
+        rows_in_db: sqlx::query_scalar("SELECT COALESCE(SUM(n), 0) FROM estimate_blocks")
             .fetch_one(&mut conn)
             .await
             .map_err(|e| e.to_string())?,
@@ -939,13 +939,25 @@ async fn verify(db: &Path, gws: &[Gw], trial: &Trial) -> Result<Verify, String> 
             continue;
         }
         v.streams_checked += 1;
-        let rows: Vec<(i64, f64, f64, f64, f64)> = sqlx::query_as(
-            "SELECT seq, t, x, y, z FROM estimates WHERE stream_id = ? ORDER BY seq",
+        // Blocks of consecutive seqs, packed (schema 3); unpacked with the service's own decoder.
+        let blocks: Vec<(i64, i64, Vec<u8>)> = sqlx::query_as(
+            "SELECT b.first_seq, b.n, b.data FROM estimate_blocks b \
+             JOIN streams s ON s.num = b.stream WHERE s.id = ? ORDER BY b.first_seq",
         )
         .bind(&g.stream_id)
         .fetch_all(&mut conn)
         .await
         .map_err(|e| e.to_string())?;
+        let mut rows: Vec<(i64, f64, f64, f64, f64)> = Vec::new();
+        for (first, n, data) in &blocks {
+            let est =
+                posetrack::storage::decode_block(data, *n as usize).map_err(|e| e.to_string())?;
+            rows.extend(
+                est.iter()
+                    .enumerate()
+                    .map(|(i, e)| (first + i as i64, e.t, e.x, e.y, e.z)),
+            );
+        }
         let n = g.hwm;
         v.expected_rows += n;
         let mut seen = vec![0u32; n as usize];
