@@ -1,11 +1,26 @@
 //! Criterion benchmarks of the engine (figures recorded in BENCHMARKS.md):
 //! - training on 100,000 synthetic frames of 7 devices, d = 3, k = 2 % (2,000 clusters);
-//! - the tracker's step with the protocol-L models (48 S16 trials, `mems`, seed 0; Euler-angle
-//!   samples for the `euler` model, quaternions for `kinematic`), and with the k = 2,000 model.
+//! - the tracker's step with the protocol-L models (48 S16 trials, `mems`, seed 0): the `euler`
+//!   model fed Euler-angle samples and fed quaternion samples (what gateways send), the
+//!   `kinematic` model fed quaternions; and the k = 2,000 model.
 //!
 //! The real data is read from `$POSETRACK_DATA` (default `../shared/data`).
+//!
+//! Instruction counts per step (load-independent, for BENCHMARKS.md): the binary also has a plain
+//! mode that runs N steps of one case and nothing else, for callgrind to count inside
+//! `Tracker::step` only:
+//!
+//! ```sh
+//! valgrind --tool=callgrind --callgrind-out-file=/tmp/cg.out \
+//!     --toggle-collect='posetrack::core::tracker::Tracker::step' \
+//!     target/release/deps/engine-<hash> --steps euler_quat 23230
+//! ```
+//!
+//! (cases `euler_euler`, `euler_quat`, `kinematic_quat`; the reported `Collected` instructions over
+//! N are the instructions per step). The trained models are cached as JSON (bit-exact round trip)
+//! in `target/step-models/` so that the count does not train under valgrind; delete them to retrain.
 
-use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{BatchSize, Criterion, Throughput, criterion_group};
 use posetrack::core::features::FeatureEncoding;
 use posetrack::core::math::EulerConvention;
 use posetrack::core::model::{ClusterCount, TrainParams, TranslationModel, train};
@@ -144,28 +159,49 @@ fn bench_steps(c: &mut Criterion, name: &str, model: &TranslationModel, frames: 
     g.finish();
 }
 
-fn bench_tracker(c: &mut Criterion) {
+/// The protocol-L cases: (short name for `--steps`, benchmark name, model encoding, sample form).
+const CASES: [(&str, &str, FeatureEncoding, OrientationForm); 3] = [
+    (
+        "euler_euler",
+        "protocol_L_euler_model_euler_samples",
+        FeatureEncoding::Euler,
+        OrientationForm::Euler,
+    ),
+    (
+        "euler_quat",
+        "protocol_L_euler_model_quaternion_samples",
+        FeatureEncoding::Euler,
+        OrientationForm::Quat,
+    ),
+    (
+        "kinematic_quat",
+        "protocol_L_kinematic_model_quaternion_samples",
+        FeatureEncoding::Kinematic,
+        OrientationForm::Quat,
+    ),
+];
+
+/// The long walk every protocol-L case tracks, with samples in `form`.
+fn walk_frames(form: OrientationForm) -> Vec<Frame> {
     let walk = data_dir().join("snu_long_walks_30fps/walk_normal_right_180.bvh");
-    for (features, form, name) in [
-        (
-            FeatureEncoding::Euler,
-            OrientationForm::Euler,
-            "protocol_L_euler_model_euler_samples",
-        ),
-        (
-            FeatureEncoding::Kinematic,
-            OrientationForm::Quat,
-            "protocol_L_kinematic_model_quaternion_samples",
-        ),
-    ] {
-        let model = protocol_l_model(features);
-        let mut opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
-        opts.sensors = VirtualSensorSpec {
-            form,
-            ..opts.sensors
-        };
-        let test = protocols::load_session(&walk, &opts).expect("long walk");
-        bench_steps(c, name, &model, &test.frames);
+    let mut opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
+    opts.sensors = VirtualSensorSpec {
+        form,
+        ..opts.sensors
+    };
+    protocols::load_session(&walk, &opts)
+        .expect("long walk")
+        .frames
+}
+
+fn bench_tracker(c: &mut Criterion) {
+    let mut models: Vec<(FeatureEncoding, TranslationModel)> = Vec::new();
+    for (_, name, features, form) in CASES {
+        if !models.iter().any(|(f, _)| *f == features) {
+            models.push((features, protocol_l_model(features)));
+        }
+        let model = &models.iter().find(|(f, _)| *f == features).unwrap().1;
+        bench_steps(c, name, model, &walk_frames(form));
     }
     let big = train(
         &[&synthetic_session(100_000, 1)],
@@ -176,5 +212,57 @@ fn bench_tracker(c: &mut Criterion) {
     bench_steps(c, "synthetic_k2000_euler_samples", &big, &test.frames);
 }
 
+/// `--steps CASE N`: N steps of one protocol-L case (the walk over and over, a fresh tracker per
+/// pass as in the benchmark), for callgrind. Prints the steps run and a checksum of the answers.
+fn count_steps(case: &str, n: usize) {
+    let (_, _, features, form) = CASES
+        .iter()
+        .copied()
+        .find(|c| c.0 == case)
+        .unwrap_or_else(|| panic!("unknown case {case:?}"));
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/step-models");
+    let path = dir.join(format!("protocol_L_{features}.json"));
+    let model = match std::fs::read_to_string(&path) {
+        Ok(text) => TranslationModel::from_json(&text).expect("cached model"),
+        Err(_) => {
+            let m = protocol_l_model(features);
+            std::fs::create_dir_all(&dir).expect("model cache directory");
+            std::fs::write(&path, m.to_json()).expect("model cache");
+            m
+        }
+    };
+    let frames = walk_frames(form);
+    let (mut done, mut sum) = (0usize, 0.0f64);
+    while done < n {
+        let mut tracker = Tracker::new(&model, TrackerConfig::at(&model, [0.0; 3])).unwrap();
+        for f in frames.iter().take(n - done) {
+            let e = tracker
+                .step(&Sample {
+                    t: f.t,
+                    orientations: &f.orientations,
+                    heading: f.heading,
+                })
+                .unwrap();
+            sum += e.position[0] + e.distance;
+            done += 1;
+        }
+    }
+    println!("{case}: {done} steps, checksum {sum:e}");
+}
+
 criterion_group!(benches, bench_tracker, bench_training);
-criterion_main!(benches);
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if let Some(i) = args.iter().position(|a| a == "--steps") {
+        let case = args.get(i + 1).expect("--steps CASE N");
+        let n = args
+            .get(i + 2)
+            .and_then(|v| v.parse().ok())
+            .expect("--steps CASE N");
+        count_steps(case, n);
+        return;
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}
