@@ -160,6 +160,74 @@ impl EulerConvention {
     }
 }
 
+impl EulerConvention {
+    /// The convention with its axis indices and sign worked out once, for converting many
+    /// quaternions (see [`EulerPlan::from_wxyz`]).
+    pub fn plan(&self) -> EulerPlan {
+        let [i, j, k] = self.axes.map(Axis::index);
+        EulerPlan {
+            i,
+            j,
+            k,
+            s: if self.cyclic() { 1.0 } else { -1.0 },
+        }
+    }
+}
+
+/// An [`EulerConvention`] prepared for the tracker's per-sample conversion of quaternions to
+/// angles.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EulerPlan {
+    i: usize,
+    j: usize,
+    k: usize,
+    s: f64,
+}
+
+impl EulerPlan {
+    /// The angles of the quaternion `[w, x, y, z]` in the planned convention: bit for bit what
+    /// `quat_from_wxyz` followed by [`EulerConvention::from_quaternion`] gives (the same
+    /// normalisation, nalgebra's rotation-matrix formulas and [`EulerConvention::from_matrix`],
+    /// operation for operation), and `[NaN; 3]` where `quat_from_wxyz` refuses the quaternion
+    /// (as `Orientation::to_euler` does), without building the intermediate values.
+    #[inline]
+    pub fn from_wxyz(&self, q: [f64; 4]) -> [f64; 3] {
+        let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+        if !n.is_finite() || n < 1e-12 {
+            return [f64::NAN; 3];
+        }
+        let (w, i, j, k) = (q[0] / n, q[1] / n, q[2] / n, q[3] / n);
+        // `UnitQuaternion::to_rotation_matrix` (nalgebra 0.35), row-major.
+        let ww = w * w;
+        let ii = i * i;
+        let jj = j * j;
+        let kk = k * k;
+        let ij = i * j * 2.0;
+        let wk = w * k * 2.0;
+        let wj = w * j * 2.0;
+        let ik = i * k * 2.0;
+        let jk = j * k * 2.0;
+        let wi = w * i * 2.0;
+        let m = [
+            [ww + ii - jj - kk, ij - wk, wj + ik],
+            [wk + ij, ww - ii + jj - kk, jk - wi],
+            [ik - wj, wi + jk, ww - ii - jj + kk],
+        ];
+        // `EulerConvention::from_matrix`.
+        let (a, b, c, s) = (self.i, self.j, self.k, self.s);
+        let sb = (s * m[a][c]).clamp(-1.0, 1.0);
+        let pitch = sb.asin();
+        if sb.abs() < 1.0 - 1e-12 {
+            let first = (-s * m[b][c]).atan2(m[c][c]);
+            let third = (-s * m[a][b]).atan2(m[a][a]);
+            [first, pitch, third]
+        } else {
+            let first = (s * m[c][b]).atan2(m[b][b]);
+            [first, pitch, 0.0]
+        }
+    }
+}
+
 impl fmt::Display for EulerConvention {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         for a in self.axes {
@@ -344,6 +412,32 @@ mod tests {
             let q = conv.to_quaternion([0.7, PI / 2.0, 0.2]);
             let back = conv.to_quaternion(conv.from_quaternion(&q));
             assert!(q.angle_to(&back) < 1e-6, "{name}");
+        }
+    }
+
+    /// The planned conversion is bit-identical to normalising and converting through nalgebra,
+    /// for every convention, random (unnormalised) quaternions and the gimbal-lock cases.
+    #[test]
+    fn planned_conversion_is_bit_identical() {
+        let mut rng = crate::core::rng::Rng::new(5);
+        for name in ALL {
+            let conv: EulerConvention = name.parse().unwrap();
+            let plan = conv.plan();
+            let mut qs: Vec<[f64; 4]> = (0..20_000)
+                .map(|_| std::array::from_fn(|_| rng.gauss(1.0)))
+                .collect();
+            qs.push(quat_to_wxyz(&conv.to_quaternion([0.7, PI / 2.0, 0.2])));
+            qs.push(quat_to_wxyz(&conv.to_quaternion([0.7, -PI / 2.0, 0.2])));
+            qs.push([0.0; 4]);
+            qs.push([f64::MAX, 1.0, 0.0, 0.0]);
+            for q in qs {
+                let want = match quat_from_wxyz(q) {
+                    Some(u) => conv.from_quaternion(&u),
+                    None => [f64::NAN; 3],
+                };
+                let got = plan.from_wxyz(q);
+                assert_eq!(got.map(f64::to_bits), want.map(f64::to_bits), "{name} {q:?}");
+            }
         }
     }
 

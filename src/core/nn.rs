@@ -40,6 +40,22 @@ pub struct NearestIndex {
     columns: Vec<f64>,
     /// Padded column length.
     stride: usize,
+    /// The CPU has AVX2: the column scan runs in 256-bit registers (the same operations in the same
+    /// order, so the same answers; no FMA). Detected at construction.
+    #[serde(skip, default = "has_avx2")]
+    avx2: bool,
+}
+
+/// True when the column scan may use AVX2 (detected once per index; `false` off x86-64).
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 impl NearestIndex {
@@ -79,6 +95,7 @@ impl NearestIndex {
             nodes,
             columns,
             stride,
+            avx2: has_avx2(),
         }
     }
 
@@ -128,9 +145,25 @@ impl NearestIndex {
     }
 
     /// The column scan for a latent size known at compile time: the query and the column offsets
-    /// stay in registers and the inner loops unroll.
+    /// stay in registers and the inner loops unroll. With AVX2 the four lanes are one register.
     #[inline]
     fn scan_columns_fixed<const D: usize>(&self, q: &[f64]) -> (usize, f64) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: `avx2` is true only when the CPU reported AVX2.
+            return unsafe { self.scan_columns_avx2::<D>(q) };
+        }
+        self.scan_columns_body::<D>(q)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn scan_columns_avx2<const D: usize>(&self, q: &[f64]) -> (usize, f64) {
+        self.scan_columns_body::<D>(q)
+    }
+
+    #[inline(always)]
+    fn scan_columns_body<const D: usize>(&self, q: &[f64]) -> (usize, f64) {
         let stride = self.stride;
         let q: [f64; D] = q[..D].try_into().expect("query of length d");
         let cols: [&[f64]; D] =

@@ -8,8 +8,8 @@
 //! allocates nothing. A malformed sample is an error that leaves the state untouched, so a stream
 //! can go on.
 
-use super::features::FeatureSpec;
-use super::math::wrap_angle;
+use super::features::{FeatureEncoding, FeatureSpec};
+use super::math::{EulerPlan, wrap_angle};
 use super::model::TranslationModel;
 use super::nn::NearestIndex;
 use super::session::Orientation;
@@ -118,6 +118,10 @@ pub struct TrackerState {
 #[derive(Clone, Debug)]
 pub struct Tracker {
     spec: FeatureSpec,
+    /// The Euler encoding: the posture is the devices' angles, converted from quaternions with
+    /// `plans` (one per device), and the posture difference is fused into the projection.
+    euler: bool,
+    plans: Vec<EulerPlan>,
     dim: usize,
     d: usize,
     p: usize,
@@ -170,6 +174,8 @@ impl Tracker {
         }
         Ok(Tracker {
             spec: model.features.clone(),
+            euler: model.features.encoding == FeatureEncoding::Euler,
+            plans: model.features.devices.iter().map(|d| d.euler.plan()).collect(),
             dim,
             d,
             p,
@@ -289,7 +295,7 @@ impl Tracker {
             };
         }
         let heading = wrap_angle(raw_heading + self.heading_offset);
-        self.spec.posture_into(s.orientations, &mut self.cur);
+        self.posture(s.orientations);
         let mut est = Estimate {
             t: s.t,
             position: self.position,
@@ -303,9 +309,11 @@ impl Tracker {
             if dt > self.max_gap_s {
                 est.gap = true;
             } else {
-                self.spec
-                    .diff_into(&self.prev, &self.cur, dt, &mut self.diff);
-                self.project();
+                if !self.euler {
+                    self.spec
+                        .diff_into(&self.prev, &self.cur, dt, &mut self.diff);
+                }
+                self.project(1.0 / dt);
                 let (c, d2) = self.index.nearest(&self.phi).expect("a model has clusters");
                 let v = self.predict(c);
                 let (sn, cs) = self.prev_heading.sin_cos();
@@ -324,33 +332,68 @@ impl Tracker {
         Ok(est)
     }
 
-    /// `phi = x B` (equation 11), with `x` the posture change (less the mean when centring).
+    /// The posture vector of a sample into `cur`. For the Euler encoding, quaternions go straight
+    /// to angles through the devices' prepared conventions (bit-identical to
+    /// [`FeatureSpec::posture_into`], which training uses).
+    #[inline]
+    fn posture(&mut self, orientations: &[Orientation]) {
+        if !self.euler {
+            self.spec.posture_into(orientations, &mut self.cur);
+            return;
+        }
+        for ((o, plan), out) in orientations
+            .iter()
+            .zip(&self.plans)
+            .zip(self.cur.chunks_exact_mut(3))
+        {
+            let e = match *o {
+                Orientation::Euler(e) => e,
+                Orientation::Quat(q) => plan.from_wxyz(q),
+            };
+            out.copy_from_slice(&e);
+        }
+    }
+
+    /// `phi = x B` (equation 11), with `x` the posture change (less the mean when centring). For
+    /// the Euler encoding `x` is formed here, row by row, as [`FeatureSpec::diff_into`] would
+    /// (`wrap(cur - prev) * (1 / dt)`, `inv` being `1 / dt`); otherwise it is in `diff`.
     /// Latent sizes up to 8 accumulate in registers: a loop over `phi` in memory would chain
     /// every multiply-add through a store and a reload, which measured as the step's hot spot.
     #[inline]
-    fn project(&mut self) {
+    fn project(&mut self, inv: f64) {
         match self.d {
-            1 => self.project_fixed::<1>(),
-            2 => self.project_fixed::<2>(),
-            3 => self.project_fixed::<3>(),
-            4 => self.project_fixed::<4>(),
-            5 => self.project_fixed::<5>(),
-            6 => self.project_fixed::<6>(),
-            7 => self.project_fixed::<7>(),
-            8 => self.project_fixed::<8>(),
-            _ => self.project_any(),
+            1 => self.project_fixed::<1>(inv),
+            2 => self.project_fixed::<2>(inv),
+            3 => self.project_fixed::<3>(inv),
+            4 => self.project_fixed::<4>(inv),
+            5 => self.project_fixed::<5>(inv),
+            6 => self.project_fixed::<6>(inv),
+            7 => self.project_fixed::<7>(inv),
+            8 => self.project_fixed::<8>(inv),
+            _ => self.project_any(inv),
+        }
+    }
+
+    /// Entry `r` of the (centred) posture change.
+    #[inline(always)]
+    fn change(&self, r: usize, inv: f64) -> f64 {
+        let x = if self.euler {
+            wrap_angle(self.cur[r] - self.prev[r]) * inv
+        } else {
+            self.diff[r]
+        };
+        if self.centre_input {
+            x - self.mean[r]
+        } else {
+            x
         }
     }
 
     #[inline]
-    fn project_fixed<const D: usize>(&mut self) {
+    fn project_fixed<const D: usize>(&mut self, inv: f64) {
         let mut acc = [0.0f64; D];
         for (r, row) in self.basis.chunks_exact(D).enumerate().take(self.dim) {
-            let x = if self.centre_input {
-                self.diff[r] - self.mean[r]
-            } else {
-                self.diff[r]
-            };
+            let x = self.change(r, inv);
             for (o, b) in acc.iter_mut().zip(row) {
                 *o += x * b;
             }
@@ -358,20 +401,18 @@ impl Tracker {
         self.phi.copy_from_slice(&acc);
     }
 
-    fn project_any(&mut self) {
+    fn project_any(&mut self, inv: f64) {
         let d = self.d;
-        self.phi.iter_mut().for_each(|v| *v = 0.0);
+        let mut phi = std::mem::take(&mut self.phi);
+        phi.iter_mut().for_each(|v| *v = 0.0);
         for r in 0..self.dim {
-            let x = if self.centre_input {
-                self.diff[r] - self.mean[r]
-            } else {
-                self.diff[r]
-            };
+            let x = self.change(r, inv);
             let row = &self.basis[r * d..(r + 1) * d];
-            for (o, b) in self.phi.iter_mut().zip(row) {
+            for (o, b) in phi.iter_mut().zip(row) {
                 *o += x * b;
             }
         }
+        self.phi = phi;
     }
 
     #[inline]
