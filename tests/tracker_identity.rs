@@ -238,13 +238,21 @@ fn compare(model: &TranslationModel, config: TrackerConfig, frames: &[Frame], wh
         assert_eq!(bits(&a), bits(&b), "{what}: step {i}: {a:?} vs {b:?}");
         if i == frames.len() / 2 {
             // The checkpoint is still the posture vector of the reference.
-            assert_eq!(fast.state().prev, slow.prev, "{what}: checkpoint at step {i}");
+            assert_eq!(
+                fast.state().prev,
+                slow.prev,
+                "{what}: checkpoint at step {i}"
+            );
         }
     }
     frames.len()
 }
 
-fn load(paths: &[std::path::PathBuf], noise: NoisePreset, form: OrientationForm) -> Vec<CaptureSession> {
+fn load(
+    paths: &[std::path::PathBuf],
+    noise: NoisePreset,
+    form: OrientationForm,
+) -> Vec<CaptureSession> {
     let mut opts = LoadOptions::with_noise(noise, 0);
     opts.sensors = VirtualSensorSpec {
         form,

@@ -165,12 +165,7 @@ impl EulerConvention {
     /// quaternions (see [`EulerPlan::from_wxyz`]).
     pub fn plan(&self) -> EulerPlan {
         let [i, j, k] = self.axes.map(Axis::index);
-        EulerPlan {
-            i,
-            j,
-            k,
-            s: if self.cyclic() { 1.0 } else { -1.0 },
-        }
+        EulerPlan { i, j, k }
     }
 }
 
@@ -181,7 +176,6 @@ pub struct EulerPlan {
     i: usize,
     j: usize,
     k: usize,
-    s: f64,
 }
 
 impl EulerPlan {
@@ -192,39 +186,63 @@ impl EulerPlan {
     /// (as `Orientation::to_euler` does), without building the intermediate values.
     #[inline]
     pub fn from_wxyz(&self, q: [f64; 4]) -> [f64; 3] {
-        let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
-        if !n.is_finite() || n < 1e-12 {
-            return [f64::NAN; 3];
+        self.from_wxyz_norm2(q, q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    }
+
+    /// As [`EulerPlan::from_wxyz`], given `n2 = w w + x x + y y + z z` (summed in that order).
+    /// The convention is dispatched to a copy with constant axes, which computes only the five
+    /// matrix entries it reads.
+    #[inline]
+    pub fn from_wxyz_norm2(&self, q: [f64; 4], n2: f64) -> [f64; 3] {
+        match (self.i, self.j, self.k) {
+            (2, 0, 1) => from_wxyz_fixed::<2, 0, 1>(q, n2),
+            (2, 1, 0) => from_wxyz_fixed::<2, 1, 0>(q, n2),
+            (0, 1, 2) => from_wxyz_fixed::<0, 1, 2>(q, n2),
+            (0, 2, 1) => from_wxyz_fixed::<0, 2, 1>(q, n2),
+            (1, 0, 2) => from_wxyz_fixed::<1, 0, 2>(q, n2),
+            _ => from_wxyz_fixed::<1, 2, 0>(q, n2),
         }
-        let (w, i, j, k) = (q[0] / n, q[1] / n, q[2] / n, q[3] / n);
-        // `UnitQuaternion::to_rotation_matrix` (nalgebra 0.35), row-major.
-        let ww = w * w;
-        let ii = i * i;
-        let jj = j * j;
-        let kk = k * k;
-        let ij = i * j * 2.0;
-        let wk = w * k * 2.0;
-        let wj = w * j * 2.0;
-        let ik = i * k * 2.0;
-        let jk = j * k * 2.0;
-        let wi = w * i * 2.0;
-        let m = [
-            [ww + ii - jj - kk, ij - wk, wj + ik],
-            [wk + ij, ww - ii + jj - kk, jk - wi],
-            [ik - wj, wi + jk, ww - ii - jj + kk],
-        ];
-        // `EulerConvention::from_matrix`.
-        let (a, b, c, s) = (self.i, self.j, self.k, self.s);
-        let sb = (s * m[a][c]).clamp(-1.0, 1.0);
-        let pitch = sb.asin();
-        if sb.abs() < 1.0 - 1e-12 {
-            let first = (-s * m[b][c]).atan2(m[c][c]);
-            let third = (-s * m[a][b]).atan2(m[a][a]);
-            [first, pitch, third]
-        } else {
-            let first = (s * m[c][b]).atan2(m[b][b]);
-            [first, pitch, 0.0]
-        }
+    }
+}
+
+/// [`EulerPlan::from_wxyz_norm2`] for the axes `I, J, K`.
+#[inline(always)]
+fn from_wxyz_fixed<const I: usize, const J: usize, const K: usize>(
+    q: [f64; 4],
+    n2: f64,
+) -> [f64; 3] {
+    let n = n2.sqrt();
+    if !n.is_finite() || n < 1e-12 {
+        return [f64::NAN; 3];
+    }
+    let (w, i, j, k) = (q[0] / n, q[1] / n, q[2] / n, q[3] / n);
+    // `UnitQuaternion::to_rotation_matrix` (nalgebra 0.35), row-major.
+    let ww = w * w;
+    let ii = i * i;
+    let jj = j * j;
+    let kk = k * k;
+    let ij = i * j * 2.0;
+    let wk = w * k * 2.0;
+    let wj = w * j * 2.0;
+    let ik = i * k * 2.0;
+    let jk = j * k * 2.0;
+    let wi = w * i * 2.0;
+    let m = [
+        [ww + ii - jj - kk, ij - wk, wj + ik],
+        [wk + ij, ww - ii + jj - kk, jk - wi],
+        [ik - wj, wi + jk, ww - ii - jj + kk],
+    ];
+    // `EulerConvention::from_matrix`.
+    let s = if (J + 3 - I) % 3 == 1 { 1.0 } else { -1.0 };
+    let sb = (s * m[I][K]).clamp(-1.0, 1.0);
+    let pitch = sb.asin();
+    if sb.abs() < 1.0 - 1e-12 {
+        let first = (-s * m[J][K]).atan2(m[K][K]);
+        let third = (-s * m[I][J]).atan2(m[I][I]);
+        [first, pitch, third]
+    } else {
+        let first = (s * m[K][J]).atan2(m[J][J]);
+        [first, pitch, 0.0]
     }
 }
 
@@ -436,7 +454,11 @@ mod tests {
                     None => [f64::NAN; 3],
                 };
                 let got = plan.from_wxyz(q);
-                assert_eq!(got.map(f64::to_bits), want.map(f64::to_bits), "{name} {q:?}");
+                assert_eq!(
+                    got.map(f64::to_bits),
+                    want.map(f64::to_bits),
+                    "{name} {q:?}"
+                );
             }
         }
     }

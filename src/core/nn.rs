@@ -35,10 +35,12 @@ pub struct NearestIndex {
     /// Original index of each point in tree order.
     ids: Vec<u32>,
     nodes: Vec<Node>,
-    /// For a scanned (tree-less) index: the points column-major, each column padded with `+inf`
-    /// to a multiple of [`LANES`] (padding never wins).
+    /// For a scanned (tree-less) index: the points in blocks of [`LANES`], each block column-major
+    /// (`d` runs of `LANES` values: block `b` holds coordinate `k` of points `LANES b + j` at
+    /// `(b d + k) LANES + j`), the last block padded with `+inf` (padding never wins). One pass
+    /// over one contiguous array with no bounds to check.
     columns: Vec<f64>,
-    /// Padded column length.
+    /// Number of points rounded up to a multiple of [`LANES`].
     stride: usize,
     /// The CPU has AVX2: the column scan runs in 256-bit registers (the same operations in the same
     /// order, so the same answers; no FMA). Detected at construction.
@@ -79,8 +81,9 @@ impl NearestIndex {
             let stride = n.div_ceil(LANES) * LANES;
             let mut cols = vec![f64::INFINITY; stride * d];
             for (i, p) in points.chunks_exact(d).enumerate() {
+                let (b, j) = (i / LANES, i % LANES);
                 for (k, v) in p.iter().enumerate() {
-                    cols[k * stride + i] = *v;
+                    cols[(b * d + k) * LANES + j] = *v;
                 }
             }
             (cols, stride)
@@ -156,41 +159,110 @@ impl NearestIndex {
         self.scan_columns_body::<D>(q)
     }
 
+    /// The column scan in AVX2 registers: one block's four distances per vector, the same
+    /// subtractions, products and sums in the same order as [`NearestIndex::scan_columns_body`]
+    /// (no FMA), and even and odd blocks in two independent minima (so the compare-and-select chain
+    /// is half as long), merged by (distance, index): the same lowest-index minimum.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn scan_columns_avx2<const D: usize>(&self, q: &[f64]) -> (usize, f64) {
-        self.scan_columns_body::<D>(q)
+        use std::arch::x86_64::*;
+        let q: [f64; D] = q[..D].try_into().expect("query of length d");
+        let mut qv = [_mm256_setzero_pd(); D];
+        for k in 0..D {
+            qv[k] = _mm256_set1_pd(q[k]);
+        }
+        // A macro, not a closure, so that the body is compiled with AVX2 whatever the rules for
+        // closures in target-feature functions.
+        macro_rules! dist {
+            ($block:expr) => {{
+                let block: &[f64] = $block;
+                debug_assert_eq!(block.len(), D * LANES);
+                let mut s = _mm256_setzero_pd();
+                for (k, qk) in qv.iter().enumerate() {
+                    // SAFETY: `block` holds D * LANES values (chunks_exact).
+                    let c = unsafe { _mm256_loadu_pd(block.as_ptr().add(k * LANES)) };
+                    let a = _mm256_sub_pd(c, *qk);
+                    s = _mm256_add_pd(s, _mm256_mul_pd(a, a));
+                }
+                s
+            }};
+        }
+        let inf = _mm256_set1_pd(f64::INFINITY);
+        let four = _mm256_set1_pd(LANES as f64);
+        let (mut sa, mut ia, mut sb, mut ib) = (inf, inf, inf, inf);
+        let mut idx = _mm256_setr_pd(0.0, 1.0, 2.0, 3.0);
+        let mut blocks = self.columns.chunks_exact(D * LANES);
+        while let Some(b0) = blocks.next() {
+            let s = dist!(b0);
+            let better = _mm256_cmp_pd::<_CMP_LT_OQ>(s, sa);
+            sa = _mm256_blendv_pd(sa, s, better);
+            ia = _mm256_blendv_pd(ia, idx, better);
+            idx = _mm256_add_pd(idx, four);
+            let Some(b1) = blocks.next() else { break };
+            let s = dist!(b1);
+            let better = _mm256_cmp_pd::<_CMP_LT_OQ>(s, sb);
+            sb = _mm256_blendv_pd(sb, s, better);
+            ib = _mm256_blendv_pd(ib, idx, better);
+            idx = _mm256_add_pd(idx, four);
+        }
+        // Per lane: the odd blocks' minimum wins if smaller, or equal at a lower index.
+        let take_b = _mm256_or_pd(
+            _mm256_cmp_pd::<_CMP_LT_OQ>(sb, sa),
+            _mm256_and_pd(
+                _mm256_cmp_pd::<_CMP_EQ_OQ>(sb, sa),
+                _mm256_cmp_pd::<_CMP_LT_OQ>(ib, ia),
+            ),
+        );
+        let (mut s, mut i) = ([0.0f64; LANES], [0.0f64; LANES]);
+        // SAFETY: both arrays hold LANES = 4 f64.
+        unsafe {
+            _mm256_storeu_pd(s.as_mut_ptr(), _mm256_blendv_pd(sa, sb, take_b));
+            _mm256_storeu_pd(i.as_mut_ptr(), _mm256_blendv_pd(ia, ib, take_b));
+        }
+        let mut best = (i[0], s[0]);
+        for j in 1..LANES {
+            if s[j] < best.1 || (s[j] == best.1 && i[j] < best.0) {
+                best = (i[j], s[j]);
+            }
+        }
+        // A lane that never took a point (every distance NaN) has index +inf: u32::MAX, as the
+        // portable scan and the tree answer.
+        let i = if best.0.is_finite() {
+            best.0 as usize
+        } else {
+            u32::MAX as usize
+        };
+        (i, best.1)
     }
 
     #[inline(always)]
     fn scan_columns_body<const D: usize>(&self, q: &[f64]) -> (usize, f64) {
-        let stride = self.stride;
         let q: [f64; D] = q[..D].try_into().expect("query of length d");
-        let cols: [&[f64]; D] =
-            std::array::from_fn(|k| &self.columns[k * stride..(k + 1) * stride]);
         let mut lanes = Lanes::new();
-        for c in 0..stride / LANES {
-            let base = c * LANES;
+        for (b, block) in self.columns.chunks_exact(D * LANES).enumerate() {
             let mut s = [0.0f64; LANES];
             for k in 0..D {
-                let col: &[f64; LANES] = cols[k][base..base + LANES].try_into().expect("lane");
+                let col: &[f64; LANES] =
+                    block[k * LANES..(k + 1) * LANES].try_into().expect("lane");
                 for j in 0..LANES {
                     let a = col[j] - q[k];
                     s[j] += a * a;
                 }
             }
-            lanes.offer(base, &s);
+            lanes.offer(b * LANES, &s);
         }
         lanes.best()
     }
 
     fn scan_columns_any(&self, q: &[f64]) -> (usize, f64) {
-        let stride = self.stride;
+        let d = self.d;
         let mut lanes = Lanes::new();
-        for base in (0..stride).step_by(LANES) {
+        for (b, block) in self.columns.chunks_exact(d * LANES).enumerate() {
+            let base = b * LANES;
             let mut s = [0.0f64; LANES];
-            for (k, &qk) in q.iter().enumerate().take(self.d) {
-                let col = &self.columns[k * stride + base..k * stride + base + LANES];
+            for (k, &qk) in q.iter().enumerate().take(d) {
+                let col = &block[k * LANES..(k + 1) * LANES];
                 for j in 0..LANES {
                     let a = col[j] - qk;
                     s[j] += a * a;
@@ -369,6 +441,8 @@ mod tests {
                 pts[7 * d..8 * d].copy_from_slice(&dup);
             }
             let idx = NearestIndex::new(&pts, d);
+            let mut plain = idx.clone();
+            plain.avx2 = false;
             for j in 0..500 {
                 let q: Vec<f64> = if j % 10 == 0 {
                     pts[(j % n) * d..(j % n + 1) * d].to_vec()
@@ -378,6 +452,11 @@ mod tests {
                 let (i, s) = idx.nearest(&q).unwrap();
                 let (bi, bs) = brute(&pts, d, &q);
                 assert_eq!((i, s), (bi, bs), "n={n} d={d}");
+                assert_eq!(
+                    plain.nearest(&q),
+                    Some((bi, bs)),
+                    "n={n} d={d} without AVX2"
+                );
             }
         }
         assert!(

@@ -175,7 +175,12 @@ impl Tracker {
         Ok(Tracker {
             spec: model.features.clone(),
             euler: model.features.encoding == FeatureEncoding::Euler,
-            plans: model.features.devices.iter().map(|d| d.euler.plan()).collect(),
+            plans: model
+                .features
+                .devices
+                .iter()
+                .map(|d| d.euler.plan())
+                .collect(),
             dim,
             d,
             p,
@@ -245,7 +250,10 @@ impl Tracker {
         self.spec.devices.len()
     }
 
-    fn check(&self, s: &Sample) -> Result<(), TrackError> {
+    /// The checks of a sample's time and device count. The orientations are checked (in device
+    /// order) as the posture is formed, by [`Tracker::posture`]; then the heading.
+    #[inline]
+    fn check_stream(&self, s: &Sample) -> Result<(), TrackError> {
         if !s.t.is_finite() {
             return Err(TrackError::NonFiniteTime(s.t));
         }
@@ -261,29 +269,35 @@ impl Tracker {
                 got: s.orientations.len(),
             });
         }
-        for (i, o) in s.orientations.iter().enumerate() {
-            let ok = match o {
-                Orientation::Quat(q) => {
-                    q.iter().all(|v| v.is_finite()) && q.iter().map(|v| v * v).sum::<f64>() > 1e-12
-                }
-                Orientation::Euler(e) => e.iter().all(|v| v.is_finite()),
-            };
-            if !ok {
-                return Err(TrackError::BadOrientation(i));
-            }
-        }
-        if let Some(h) = s.heading
-            && !h.is_finite()
-        {
-            return Err(TrackError::BadHeading(h));
-        }
         Ok(())
+    }
+
+    /// A finite quaternion of squared norm `n2 > 1e-12`, or finite Euler angles.
+    #[inline(always)]
+    fn valid_quat(q: &[f64; 4], n2: f64) -> bool {
+        q.iter().all(|v| v.is_finite()) && n2 > 1e-12
+    }
+
+    #[inline(always)]
+    fn valid(o: &Orientation) -> bool {
+        match o {
+            Orientation::Quat(q) => {
+                Tracker::valid_quat(q, q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+            }
+            Orientation::Euler(e) => e.iter().all(|v| v.is_finite()),
+        }
     }
 
     /// Takes the next sample and returns the new estimate. The first sample only sets the
     /// reference posture and heading. Errors leave the tracker as it was.
     pub fn step(&mut self, s: &Sample) -> Result<Estimate, TrackError> {
-        self.check(s)?;
+        self.check_stream(s)?;
+        self.posture(s.orientations)?;
+        if let Some(h) = s.heading
+            && !h.is_finite()
+        {
+            return Err(TrackError::BadHeading(h));
+        }
         let raw_heading = self.spec.heading(s.orientations, s.heading);
         if !raw_heading.is_finite() {
             return Err(TrackError::BadHeading(raw_heading));
@@ -295,7 +309,6 @@ impl Tracker {
             };
         }
         let heading = wrap_angle(raw_heading + self.heading_offset);
-        self.posture(s.orientations);
         let mut est = Estimate {
             t: s.t,
             position: self.position,
@@ -332,26 +345,44 @@ impl Tracker {
         Ok(est)
     }
 
-    /// The posture vector of a sample into `cur`. For the Euler encoding, quaternions go straight
-    /// to angles through the devices' prepared conventions (bit-identical to
-    /// [`FeatureSpec::posture_into`], which training uses).
+    /// Checks the orientations (the first bad one is the error) and writes the posture vector of
+    /// the sample into `cur`, which is scratch until the step succeeds. For the Euler encoding,
+    /// quaternions go straight to angles through the devices' prepared conventions, with the squared
+    /// norm of the check reused (bit-identical to [`FeatureSpec::posture_into`], which training
+    /// uses: the check's sum `-0 + w w + ...` equals `w w + ...` exactly).
     #[inline]
-    fn posture(&mut self, orientations: &[Orientation]) {
+    fn posture(&mut self, orientations: &[Orientation]) -> Result<(), TrackError> {
         if !self.euler {
+            if let Some(i) = orientations.iter().position(|o| !Tracker::valid(o)) {
+                return Err(TrackError::BadOrientation(i));
+            }
             self.spec.posture_into(orientations, &mut self.cur);
-            return;
+            return Ok(());
         }
-        for ((o, plan), out) in orientations
+        for (i, ((o, plan), out)) in orientations
             .iter()
             .zip(&self.plans)
             .zip(self.cur.chunks_exact_mut(3))
+            .enumerate()
         {
             let e = match *o {
-                Orientation::Euler(e) => e,
-                Orientation::Quat(q) => plan.from_wxyz(q),
+                Orientation::Euler(e) => {
+                    if !e.iter().all(|v| v.is_finite()) {
+                        return Err(TrackError::BadOrientation(i));
+                    }
+                    e
+                }
+                Orientation::Quat(q) => {
+                    let n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+                    if !Tracker::valid_quat(&q, n2) {
+                        return Err(TrackError::BadOrientation(i));
+                    }
+                    plan.from_wxyz_norm2(q, n2)
+                }
             };
             out.copy_from_slice(&e);
         }
+        Ok(())
     }
 
     /// `phi = x B` (equation 11), with `x` the posture change (less the mean when centring). For
@@ -391,13 +422,18 @@ impl Tracker {
 
     #[inline]
     fn project_fixed<const D: usize>(&mut self, inv: f64) {
-        let mut acc = [0.0f64; D];
-        for (r, row) in self.basis.chunks_exact(D).enumerate().take(self.dim) {
-            let x = self.change(r, inv);
-            for (o, b) in acc.iter_mut().zip(row) {
-                *o += x * b;
-            }
-        }
+        let (b, m) = (&self.basis, &self.mean);
+        let (cur, prev, diff) = (&self.cur, &self.prev, &self.diff);
+        let wrapped = |(c, p): (&f64, &f64)| wrap_angle(c - p) * inv;
+        let acc: [f64; D] = match (self.euler, self.centre_input) {
+            (true, false) => accumulate(b, cur.iter().zip(prev).map(wrapped)),
+            (true, true) => accumulate(
+                b,
+                cur.iter().zip(prev).map(wrapped).zip(m).map(|(x, m)| x - m),
+            ),
+            (false, false) => accumulate(b, diff.iter().copied()),
+            (false, true) => accumulate(b, diff.iter().zip(m).map(|(x, m)| x - m)),
+        };
         self.phi.copy_from_slice(&acc);
     }
 
@@ -434,4 +470,17 @@ impl Tracker {
         }
         v
     }
+}
+
+/// `sum_r x_r B_r` over the rows `B_r` of the D-column `basis`, accumulated in registers in row
+/// order (`0 + x_0 b_0 + x_1 b_1 + ...` per column, as the plain loop).
+#[inline(always)]
+fn accumulate<const D: usize>(basis: &[f64], x: impl Iterator<Item = f64>) -> [f64; D] {
+    let mut acc = [0.0f64; D];
+    for (row, x) in basis.chunks_exact(D).zip(x) {
+        for (o, b) in acc.iter_mut().zip(row) {
+            *o += x * b;
+        }
+    }
+    acc
 }
