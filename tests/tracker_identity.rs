@@ -128,6 +128,8 @@ impl<'m> Reference<'m> {
         }
     }
 
+    // Indexed as the step was written, on purpose.
+    #[allow(clippy::needless_range_loop)]
     fn step(&mut self, s: &Sample) -> Estimate {
         let m = self.model;
         let spec = &m.features;
