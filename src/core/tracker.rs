@@ -8,8 +8,8 @@
 //! allocates nothing. A malformed sample is an error that leaves the state untouched, so a stream
 //! can go on.
 
-use super::features::FeatureSpec;
-use super::math::wrap_angle;
+use super::features::{FeatureEncoding, FeatureSpec};
+use super::math::{EulerPlan, wrap_angle};
 use super::model::TranslationModel;
 use super::nn::NearestIndex;
 use super::session::Orientation;
@@ -118,6 +118,10 @@ pub struct TrackerState {
 #[derive(Clone, Debug)]
 pub struct Tracker {
     spec: FeatureSpec,
+    /// The Euler encoding: the posture is the devices' angles, converted from quaternions with
+    /// `plans` (one per device), and the posture difference is fused into the projection.
+    euler: bool,
+    plans: Vec<EulerPlan>,
     dim: usize,
     d: usize,
     p: usize,
@@ -170,6 +174,13 @@ impl Tracker {
         }
         Ok(Tracker {
             spec: model.features.clone(),
+            euler: model.features.encoding == FeatureEncoding::Euler,
+            plans: model
+                .features
+                .devices
+                .iter()
+                .map(|d| d.euler.plan())
+                .collect(),
             dim,
             d,
             p,
@@ -239,7 +250,10 @@ impl Tracker {
         self.spec.devices.len()
     }
 
-    fn check(&self, s: &Sample) -> Result<(), TrackError> {
+    /// The checks of a sample's time and device count. The orientations are checked (in device
+    /// order) as the posture is formed, by [`Tracker::posture`]; then the heading.
+    #[inline]
+    fn check_stream(&self, s: &Sample) -> Result<(), TrackError> {
         if !s.t.is_finite() {
             return Err(TrackError::NonFiniteTime(s.t));
         }
@@ -255,29 +269,35 @@ impl Tracker {
                 got: s.orientations.len(),
             });
         }
-        for (i, o) in s.orientations.iter().enumerate() {
-            let ok = match o {
-                Orientation::Quat(q) => {
-                    q.iter().all(|v| v.is_finite()) && q.iter().map(|v| v * v).sum::<f64>() > 1e-12
-                }
-                Orientation::Euler(e) => e.iter().all(|v| v.is_finite()),
-            };
-            if !ok {
-                return Err(TrackError::BadOrientation(i));
-            }
-        }
-        if let Some(h) = s.heading
-            && !h.is_finite()
-        {
-            return Err(TrackError::BadHeading(h));
-        }
         Ok(())
+    }
+
+    /// A finite quaternion of squared norm `n2 > 1e-12`, or finite Euler angles.
+    #[inline(always)]
+    fn valid_quat(q: &[f64; 4], n2: f64) -> bool {
+        q.iter().all(|v| v.is_finite()) && n2 > 1e-12
+    }
+
+    #[inline(always)]
+    fn valid(o: &Orientation) -> bool {
+        match o {
+            Orientation::Quat(q) => {
+                Tracker::valid_quat(q, q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+            }
+            Orientation::Euler(e) => e.iter().all(|v| v.is_finite()),
+        }
     }
 
     /// Takes the next sample and returns the new estimate. The first sample only sets the
     /// reference posture and heading. Errors leave the tracker as it was.
     pub fn step(&mut self, s: &Sample) -> Result<Estimate, TrackError> {
-        self.check(s)?;
+        self.check_stream(s)?;
+        self.posture(s.orientations)?;
+        if let Some(h) = s.heading
+            && !h.is_finite()
+        {
+            return Err(TrackError::BadHeading(h));
+        }
         let raw_heading = self.spec.heading(s.orientations, s.heading);
         if !raw_heading.is_finite() {
             return Err(TrackError::BadHeading(raw_heading));
@@ -289,7 +309,6 @@ impl Tracker {
             };
         }
         let heading = wrap_angle(raw_heading + self.heading_offset);
-        self.spec.posture_into(s.orientations, &mut self.cur);
         let mut est = Estimate {
             t: s.t,
             position: self.position,
@@ -303,9 +322,11 @@ impl Tracker {
             if dt > self.max_gap_s {
                 est.gap = true;
             } else {
-                self.spec
-                    .diff_into(&self.prev, &self.cur, dt, &mut self.diff);
-                self.project();
+                if !self.euler {
+                    self.spec
+                        .diff_into(&self.prev, &self.cur, dt, &mut self.diff);
+                }
+                self.project(1.0 / dt);
                 let (c, d2) = self.index.nearest(&self.phi).expect("a model has clusters");
                 let v = self.predict(c);
                 let (sn, cs) = self.prev_heading.sin_cos();
@@ -324,54 +345,110 @@ impl Tracker {
         Ok(est)
     }
 
-    /// `phi = x B` (equation 11), with `x` the posture change (less the mean when centring).
+    /// Checks the orientations (the first bad one is the error) and writes the posture vector of
+    /// the sample into `cur`, which is scratch until the step succeeds. For the Euler encoding,
+    /// quaternions go straight to angles through the devices' prepared conventions, with the squared
+    /// norm of the check reused (bit-identical to [`FeatureSpec::posture_into`], which training
+    /// uses: the check's sum `-0 + w w + ...` equals `w w + ...` exactly).
+    #[inline]
+    fn posture(&mut self, orientations: &[Orientation]) -> Result<(), TrackError> {
+        if !self.euler {
+            if let Some(i) = orientations.iter().position(|o| !Tracker::valid(o)) {
+                return Err(TrackError::BadOrientation(i));
+            }
+            self.spec.posture_into(orientations, &mut self.cur);
+            return Ok(());
+        }
+        for (i, ((o, plan), out)) in orientations
+            .iter()
+            .zip(&self.plans)
+            .zip(self.cur.chunks_exact_mut(3))
+            .enumerate()
+        {
+            let e = match *o {
+                Orientation::Euler(e) => {
+                    if !e.iter().all(|v| v.is_finite()) {
+                        return Err(TrackError::BadOrientation(i));
+                    }
+                    e
+                }
+                Orientation::Quat(q) => {
+                    let n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+                    if !Tracker::valid_quat(&q, n2) {
+                        return Err(TrackError::BadOrientation(i));
+                    }
+                    plan.from_wxyz_norm2(q, n2)
+                }
+            };
+            out.copy_from_slice(&e);
+        }
+        Ok(())
+    }
+
+    /// `phi = x B` (equation 11), with `x` the posture change (less the mean when centring). For
+    /// the Euler encoding `x` is formed here, row by row, as [`FeatureSpec::diff_into`] would
+    /// (`wrap(cur - prev) * (1 / dt)`, `inv` being `1 / dt`); otherwise it is in `diff`.
     /// Latent sizes up to 8 accumulate in registers: a loop over `phi` in memory would chain
     /// every multiply-add through a store and a reload, which measured as the step's hot spot.
     #[inline]
-    fn project(&mut self) {
+    fn project(&mut self, inv: f64) {
         match self.d {
-            1 => self.project_fixed::<1>(),
-            2 => self.project_fixed::<2>(),
-            3 => self.project_fixed::<3>(),
-            4 => self.project_fixed::<4>(),
-            5 => self.project_fixed::<5>(),
-            6 => self.project_fixed::<6>(),
-            7 => self.project_fixed::<7>(),
-            8 => self.project_fixed::<8>(),
-            _ => self.project_any(),
+            1 => self.project_fixed::<1>(inv),
+            2 => self.project_fixed::<2>(inv),
+            3 => self.project_fixed::<3>(inv),
+            4 => self.project_fixed::<4>(inv),
+            5 => self.project_fixed::<5>(inv),
+            6 => self.project_fixed::<6>(inv),
+            7 => self.project_fixed::<7>(inv),
+            8 => self.project_fixed::<8>(inv),
+            _ => self.project_any(inv),
+        }
+    }
+
+    /// Entry `r` of the (centred) posture change.
+    #[inline(always)]
+    fn change(&self, r: usize, inv: f64) -> f64 {
+        let x = if self.euler {
+            wrap_angle(self.cur[r] - self.prev[r]) * inv
+        } else {
+            self.diff[r]
+        };
+        if self.centre_input {
+            x - self.mean[r]
+        } else {
+            x
         }
     }
 
     #[inline]
-    fn project_fixed<const D: usize>(&mut self) {
-        let mut acc = [0.0f64; D];
-        for (r, row) in self.basis.chunks_exact(D).enumerate().take(self.dim) {
-            let x = if self.centre_input {
-                self.diff[r] - self.mean[r]
-            } else {
-                self.diff[r]
-            };
-            for (o, b) in acc.iter_mut().zip(row) {
-                *o += x * b;
-            }
-        }
+    fn project_fixed<const D: usize>(&mut self, inv: f64) {
+        let (b, m) = (&self.basis, &self.mean);
+        let (cur, prev, diff) = (&self.cur, &self.prev, &self.diff);
+        let wrapped = |(c, p): (&f64, &f64)| wrap_angle(c - p) * inv;
+        let acc: [f64; D] = match (self.euler, self.centre_input) {
+            (true, false) => accumulate(b, cur.iter().zip(prev).map(wrapped)),
+            (true, true) => accumulate(
+                b,
+                cur.iter().zip(prev).map(wrapped).zip(m).map(|(x, m)| x - m),
+            ),
+            (false, false) => accumulate(b, diff.iter().copied()),
+            (false, true) => accumulate(b, diff.iter().zip(m).map(|(x, m)| x - m)),
+        };
         self.phi.copy_from_slice(&acc);
     }
 
-    fn project_any(&mut self) {
+    fn project_any(&mut self, inv: f64) {
         let d = self.d;
-        self.phi.iter_mut().for_each(|v| *v = 0.0);
+        let mut phi = std::mem::take(&mut self.phi);
+        phi.iter_mut().for_each(|v| *v = 0.0);
         for r in 0..self.dim {
-            let x = if self.centre_input {
-                self.diff[r] - self.mean[r]
-            } else {
-                self.diff[r]
-            };
+            let x = self.change(r, inv);
             let row = &self.basis[r * d..(r + 1) * d];
-            for (o, b) in self.phi.iter_mut().zip(row) {
+            for (o, b) in phi.iter_mut().zip(row) {
                 *o += x * b;
             }
         }
+        self.phi = phi;
     }
 
     #[inline]
@@ -393,4 +470,17 @@ impl Tracker {
         }
         v
     }
+}
+
+/// `sum_r x_r B_r` over the rows `B_r` of the D-column `basis`, accumulated in registers in row
+/// order (`0 + x_0 b_0 + x_1 b_1 + ...` per column, as the plain loop).
+#[inline(always)]
+fn accumulate<const D: usize>(basis: &[f64], x: impl Iterator<Item = f64>) -> [f64; D] {
+    let mut acc = [0.0f64; D];
+    for (row, x) in basis.chunks_exact(D).zip(x) {
+        for (o, b) in acc.iter_mut().zip(row) {
+            *o += x * b;
+        }
+    }
+    acc
 }
