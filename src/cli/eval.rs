@@ -2,6 +2,7 @@
 
 use crate::core::eval::TrialEvaluation;
 use crate::core::features::FeatureEncoding;
+use crate::core::kmeans::KMeansAlgorithm;
 use crate::core::model::{ClusterCount, TrainParams};
 use crate::core::sensors::NoisePreset;
 use crate::protocols::{self, LoadOptions, Protocol, Report, Split};
@@ -40,6 +41,10 @@ pub struct EvalArgs {
     /// k-means restarts.
     #[arg(long, default_value_t = TrainParams::default().kmeans_restarts)]
     restarts: usize,
+    /// k-means algorithm: scalable (k-means||, Hamerly, relative tolerance) or classic
+    /// (k-means++, absolute tolerance: the fits before issue 9).
+    #[arg(long, default_value_t = TrainParams::default().kmeans_algorithm)]
+    kmeans_algorithm: KMeansAlgorithm,
     /// Centre posture differences before projecting (beyond the paper).
     #[arg(long)]
     centre: bool,
@@ -78,6 +83,7 @@ impl EvalArgs {
                 None => ClusterCount::Fraction(self.cluster_fraction),
             },
             kmeans_restarts: self.restarts,
+            kmeans_algorithm: self.kmeans_algorithm,
             seed: self.seed,
             centre: self.centre,
             intercept: self.intercept,

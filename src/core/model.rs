@@ -11,7 +11,7 @@
 //! are [`FitError`]s. The fitted [`TranslationModel`] is a versioned serde value.
 
 use super::features::{FeatureEncoding, FeatureError, FeatureSpec};
-use super::kmeans::{KMeansError, KMeansParams, kmeans_with_progress};
+use super::kmeans::{KMeansAlgorithm, KMeansError, KMeansParams, kmeans_with_progress};
 use super::lstsq;
 use super::math::rotate_z;
 use super::pca::{Pca, PcaError};
@@ -56,6 +56,12 @@ pub struct TrainParams {
     pub kmeans_restarts: usize,
     /// Lloyd iterations per restart at most.
     pub kmeans_max_iter: usize,
+    /// The k-means algorithm: `scalable` (k-means|| seeding, Hamerly-accelerated Lloyd stopping
+    /// on a relative tolerance, all cores) or `classic` (k-means++ seeding, Lloyd to an absolute
+    /// tolerance: every model trained before the choice existed, which is what a stored value
+    /// without the field means).
+    #[serde(default = "KMeansAlgorithm::legacy")]
+    pub kmeans_algorithm: KMeansAlgorithm,
     /// Seed of every random choice in training.
     pub seed: u64,
     /// Centre posture differences before projecting (off: equation 11 projects uncentred).
@@ -77,6 +83,7 @@ impl Default for TrainParams {
             clusters: ClusterCount::Fraction(0.02),
             kmeans_restarts: 5,
             kmeans_max_iter: 100,
+            kmeans_algorithm: DEFAULT_KMEANS_ALGORITHM,
             seed: 0,
             centre: false,
             intercept: false,
@@ -85,6 +92,9 @@ impl Default for TrainParams {
         }
     }
 }
+
+/// The k-means algorithm of new trainings (docs/decisions.md, "k-means default").
+pub const DEFAULT_KMEANS_ALGORITHM: KMeansAlgorithm = KMeansAlgorithm::Scalable;
 
 /// A parameter that is wrong whatever the data.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
@@ -120,6 +130,11 @@ impl TrainParams {
     /// Sets the number of clusters.
     pub fn clusters(mut self, c: ClusterCount) -> Self {
         self.clusters = c;
+        self
+    }
+    /// Sets the k-means algorithm.
+    pub fn kmeans_algorithm(mut self, a: KMeansAlgorithm) -> Self {
+        self.kmeans_algorithm = a;
         self
     }
     /// Sets the seed.
@@ -499,12 +514,36 @@ pub fn train(
     train_with_progress(sessions, params, &mut |_, _| {})
 }
 
-/// [`train`], reporting each stage and the fraction done (0 to 1) to `progress`.
-pub fn train_with_progress(
+/// The points training clusters: the PCA projection of the posture differences of `sessions`
+/// (row-major, `n x d`), with what the rest of training needs.
+struct Latent {
+    spec: FeatureSpec,
+    dim: usize,
+    d: usize,
+    n: usize,
+    k_req: usize,
+    pairs: TrainingPairs,
+    pca: Pca,
+    phi: DMatrix<f64>,
+    pts: Vec<f64>,
+}
+
+/// The latent points k-means clusters when training on `sessions` with `params` (row-major,
+/// `n x d`), and the number of clusters it asks for: for comparing clusterings on the very points
+/// training uses (`benches/kmeans.rs`).
+pub fn latent_points(
+    sessions: &[&CaptureSession],
+    params: &TrainParams,
+) -> Result<(Vec<f64>, usize, usize), FitError> {
+    let l = latent(sessions, params, &mut |_, _| {})?;
+    Ok((l.pts, l.d, l.k_req))
+}
+
+fn latent(
     sessions: &[&CaptureSession],
     params: &TrainParams,
     progress: &mut dyn FnMut(Stage, f64),
-) -> Result<TranslationModel, FitError> {
+) -> Result<Latent, FitError> {
     params.check()?;
     let first = *sessions.first().ok_or(FitError::NoSessions)?;
     progress(Stage::Features, 0.0);
@@ -529,7 +568,6 @@ pub fn train_with_progress(
     let pairs = training_pairs(&spec, sessions, params.max_gap_s);
     let n = pairs.dt.len();
     let k_req = params.clusters.resolve(n);
-    let p = d + usize::from(params.intercept);
     let needed = (d + 1).max(k_req).max(2);
     if n < needed {
         return Err(FitError::NotEnoughSamples {
@@ -549,6 +587,37 @@ pub fn train_with_progress(
             pts.push(phi[(r, c)]);
         }
     }
+    Ok(Latent {
+        spec,
+        dim,
+        d,
+        n,
+        k_req,
+        pairs,
+        pca,
+        phi,
+        pts,
+    })
+}
+
+/// [`train`], reporting each stage and the fraction done (0 to 1) to `progress`.
+pub fn train_with_progress(
+    sessions: &[&CaptureSession],
+    params: &TrainParams,
+    progress: &mut dyn FnMut(Stage, f64),
+) -> Result<TranslationModel, FitError> {
+    let Latent {
+        spec,
+        dim,
+        d,
+        n,
+        k_req,
+        pairs,
+        pca,
+        phi,
+        pts,
+    } = latent(sessions, params, progress)?;
+    let p = d + usize::from(params.intercept);
     // Clustering takes most of the time: report each k-means restart (0.35 to 0.8).
     let km = kmeans_with_progress(
         &pts,
@@ -557,8 +626,10 @@ pub fn train_with_progress(
             k: k_req,
             restarts: params.kmeans_restarts,
             max_iter: params.kmeans_max_iter,
-            tol: 1e-12,
+            tol: params.kmeans_algorithm.default_tol(),
             seed: params.seed,
+            algorithm: params.kmeans_algorithm,
+            threads: 0,
         },
         &mut |f| progress(Stage::Clustering, 0.35 + 0.45 * f),
     )?;

@@ -5,6 +5,7 @@ use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiJsonRaw, ApiPath};
 use super::idem;
 use crate::core::features::FeatureEncoding;
+use crate::core::kmeans::KMeansAlgorithm;
 use crate::core::model::{ClusterCount, ParamError, TrainParams};
 use crate::service::AppState;
 use crate::service::error::ServiceResult;
@@ -46,6 +47,11 @@ pub struct TrainRequest {
     /// Lloyd iterations per restart at most (default 100), 1 to 10,000.
     #[schema(minimum = 1, maximum = 10000)]
     pub kmeans_max_iter: Option<usize>,
+    /// `scalable` (default: k-means|| seeding, Lloyd with Hamerly's bounds until the centres
+    /// move less than 1e-4 of the points' variance) or `classic` (k-means++ seeding, Lloyd to an
+    /// absolute tolerance of 1e-12: the models trained before the choice existed).
+    #[schema(value_type = Option<KMeansAlgorithmDoc>)]
+    pub kmeans_algorithm: Option<KMeansAlgorithm>,
     /// Seed of every random choice in training (default 0).
     pub seed: Option<u64>,
     /// Centre posture differences before projecting (default false).
@@ -72,6 +78,18 @@ enum FeatureEncodingDoc {
     Kinematic,
 }
 
+/// The k-means algorithms.
+#[derive(ToSchema)]
+#[schema(as = KMeansAlgorithm)]
+#[allow(dead_code)]
+#[serde(rename_all = "lowercase")]
+enum KMeansAlgorithmDoc {
+    /// k-means|| seeding, Hamerly-accelerated Lloyd, relative tolerance (the default).
+    Scalable,
+    /// k-means++ seeding, Lloyd to an absolute tolerance (models trained before issue 9).
+    Classic,
+}
+
 impl TrainRequest {
     pub fn params(&self) -> ApiResult<TrainParams> {
         let d = TrainParams::default();
@@ -92,6 +110,7 @@ impl TrainRequest {
             },
             kmeans_restarts: self.kmeans_restarts.unwrap_or(d.kmeans_restarts),
             kmeans_max_iter: self.kmeans_max_iter.unwrap_or(d.kmeans_max_iter),
+            kmeans_algorithm: self.kmeans_algorithm.unwrap_or(d.kmeans_algorithm),
             seed: self.seed.unwrap_or(d.seed),
             centre: self.centre.unwrap_or(d.centre),
             intercept: self.intercept.unwrap_or(d.intercept),
