@@ -3,16 +3,17 @@
 //! one timed fit per call, its figures printed as one JSON line.
 //!
 //! ```text
-//! cargo bench --bench kmeans -- export OUT.npy [--tile T] [--jitter S]
+//! cargo bench --bench kmeans -- export OUT.npy [--tile T] [--jitter S] [--k K]
 //! cargo bench --bench kmeans -- run POINTS.npy K classic|scalable [--restarts R] [--max-iter M] [--threads N]
 //! ```
 //!
 //! `export` writes the PCA-projected posture differences of the protocol-L training set (the 48
 //! S16 locomotion trials, `mems` preset, seed 0, Euler features, d = 3; `$POSETRACK_DATA`,
-//! default `../shared/data`) as a float64 `.npy`, and prints `n`, `d` and the k training asks for
-//! (2 % of n). With `--tile T` it writes T copies, every copy after the first moved by seeded
-//! Gaussian jitter of S (default 0.02) times each dimension's standard deviation: the 1 M-point
-//! set. `run` times one `kmeans` call (all restarts) on such a file.
+//! default `../shared/data`) as a float64 `.npy`, and prints `n`, `d` and k (2 % of n as training
+//! asks for, or `--k`). The set has 3,383 points; `--tile T` writes T copies, every copy after
+//! the first moved by seeded Gaussian jitter of S (default 0.02) times each dimension's standard
+//! deviation: 30 copies are the issue's 100 k points (101,490, k = 2,029), 296 the 1 M points
+//! (1,001,368; k = 20,000 by `--k`). `run` times one `kmeans` call (all restarts) on such a file.
 
 use posetrack::core::kmeans::{KMeansAlgorithm, KMeansParams, kmeans};
 use posetrack::core::model::{TrainParams, latent_points};
@@ -113,10 +114,8 @@ fn export(args: &[String]) {
     }
     write_npy(&out, &all, d).expect("write the points");
     let n = all.len() / d;
-    println!(
-        "{{\"n\": {n}, \"d\": {d}, \"k\": {}}}",
-        params.clusters.resolve(n)
-    );
+    let k = flag(args, "--k").unwrap_or_else(|| params.clusters.resolve(n));
+    println!("{{\"n\": {n}, \"d\": {d}, \"k\": {k}}}");
 }
 
 fn run(args: &[String]) {
@@ -153,7 +152,7 @@ fn main() {
         Some("run") => run(&args[1..]),
         _ => {
             eprintln!(
-                "usage: kmeans export OUT.npy [--tile T] [--jitter S] | run POINTS.npy K classic|scalable [--restarts R] [--max-iter M] [--threads N]"
+                "usage: kmeans export OUT.npy [--tile T] [--jitter S] [--k K] | run POINTS.npy K classic|scalable [--restarts R] [--max-iter M] [--threads N]"
             );
             std::process::exit(2);
         }

@@ -6,7 +6,7 @@
 //!   centre does not depend on the split, and the centres are summed in point order).
 //! - [`KMeansAlgorithm::Scalable`]: k-means|| seeding (Bahmani et al., "Scalable K-Means++", VLDB
 //!   2012: oversampling `2k` per round, 5 rounds, the candidates weighted by the points nearest
-//!   to them and reclustered by weighted k-means++), then Lloyd's iterations accelerated by
+//!   to them and reclustered by greedy weighted k-means++ as scikit-learn's), then Lloyd's iterations accelerated by
 //!   Hamerly's bounds ("Making k-means even faster", SDM 2010), stopping when the sum of squared
 //!   centre shifts is at most `tol` times the mean per-dimension variance of the points
 //!   (scikit-learn's rule) or when no label changes. Deterministic for a seed whatever the number
@@ -547,11 +547,28 @@ fn spatial_blocks(
     spatial_blocks(pts, d, right, lo + mid, out);
 }
 
-/// Weighted k-means++ over `m` candidates (m x d, weights `w > 0`): the first centre with
-/// probability proportional to its weight, each next one proportional to weight times squared
-/// distance to the nearest chosen centre. The candidates are kept in spatial blocks with bounding
-/// boxes, so a new centre only touches the blocks it can bring closer, and a draw walks block
-/// sums before one block: about O(m / BLOCK) per centre instead of O(m).
+/// Blocks per group of the weighted k-means++ (a second level of bounding boxes).
+const GROUP: usize = 32;
+
+/// Squared distance from `q` to the box `[lo, hi]` (0 inside).
+#[inline]
+fn box_gap2(q: &[f64], lo: &[f64], hi: &[f64]) -> f64 {
+    let mut gap = 0.0;
+    for ((v, a), b) in q.iter().zip(lo).zip(hi) {
+        let g = (a - v).max(v - b).max(0.0);
+        gap += g * g;
+    }
+    gap
+}
+
+/// Greedy weighted k-means++ over `m` candidates (m x d, weights `w > 0`), as scikit-learn's
+/// k-means++ (Arthur and Vassilvitskii's greedy variant): the first centre with probability
+/// proportional to its weight; then, for each next centre, `2 + ln k` trials drawn with
+/// probability proportional to weight times squared distance to the nearest chosen centre, and
+/// the trial that lowers the weighted potential most is kept. The candidates are kept in spatial
+/// blocks and groups of blocks with bounding boxes and their largest squared distance, so a trial
+/// only visits the blocks it can bring closer, and a draw walks block sums: far below O(m) per
+/// trial once the centres cover the set.
 fn weighted_plus_plus(cand: &[f64], w: &[f64], d: usize, k: usize, rng: &mut Rng) -> Vec<f64> {
     let m = w.len();
     let mut ids: Vec<usize> = (0..m).collect();
@@ -564,20 +581,49 @@ fn weighted_plus_plus(cand: &[f64], w: &[f64], d: usize, k: usize, rng: &mut Rng
         wts.push(w[i]);
     }
     let nb = blocks.len();
+    let ng = nb.div_ceil(GROUP);
     let mut lo = vec![f64::INFINITY; nb * d];
     let mut hi = vec![f64::NEG_INFINITY; nb * d];
+    let mut glo = vec![f64::INFINITY; ng * d];
+    let mut ghi = vec![f64::NEG_INFINITY; ng * d];
     for (b, &(a, e)) in blocks.iter().enumerate() {
+        let g = b / GROUP;
         for i in a..e {
             for j in 0..d {
                 let v = pts[i * d + j];
                 lo[b * d + j] = lo[b * d + j].min(v);
                 hi[b * d + j] = hi[b * d + j].max(v);
+                glo[g * d + j] = glo[g * d + j].min(v);
+                ghi[g * d + j] = ghi[g * d + j].max(v);
             }
         }
     }
     let mut d2 = vec![f64::INFINITY; m];
     let mut bsum = vec![0.0; nb];
     let mut bmax = vec![f64::INFINITY; nb];
+    let mut gmax = vec![f64::INFINITY; ng];
+    // How much adding `q` would lower the weighted potential.
+    let reduction = |q: &[f64], d2: &[f64], bmax: &[f64], gmax: &[f64]| -> f64 {
+        let mut red = 0.0;
+        for g in 0..ng {
+            if box_gap2(q, &glo[g * d..(g + 1) * d], &ghi[g * d..(g + 1) * d]) >= gmax[g] {
+                continue;
+            }
+            for b in g * GROUP..((g + 1) * GROUP).min(nb) {
+                if box_gap2(q, &lo[b * d..(b + 1) * d], &hi[b * d..(b + 1) * d]) >= bmax[b] {
+                    continue;
+                }
+                let (a, e) = blocks[b];
+                for i in a..e {
+                    let t = dist2(&pts[i * d..(i + 1) * d], q);
+                    if t < d2[i] {
+                        red += wts[i] * (d2[i] - t);
+                    }
+                }
+            }
+        }
+        red
+    };
     let mut centres = Vec::with_capacity(k * d);
     // The first centre by weight alone.
     let total_w: f64 = wts.iter().sum();
@@ -590,71 +636,84 @@ fn weighted_plus_plus(cand: &[f64], w: &[f64], d: usize, k: usize, rng: &mut Rng
         }
         r -= wi;
     }
+    let trials = 2 + (k as f64).ln() as usize;
     for c in 0..k {
         if c > 0 {
             let total: f64 = bsum.iter().sum();
             pick = if total > 0.0 {
-                let mut r = rng.uniform() * total;
-                let mut chosen = None;
-                let mut last_positive = 0;
-                for (b, &s) in bsum.iter().enumerate() {
-                    if s <= 0.0 {
-                        continue;
+                let mut best = (usize::MAX, f64::NEG_INFINITY);
+                for _ in 0..trials {
+                    let t = draw(rng.uniform() * total, &bsum, &blocks, &wts, &d2);
+                    let red = reduction(&pts[t * d..(t + 1) * d], &d2, &bmax, &gmax);
+                    if red > best.1 {
+                        best = (t, red);
                     }
-                    last_positive = b;
-                    if r < s {
-                        chosen = Some(b);
-                        break;
-                    }
-                    r -= s;
                 }
-                let b = chosen.unwrap_or(last_positive);
-                let (a, e) = blocks[b];
-                let mut pick = None;
-                let mut last = a;
-                for i in a..e {
-                    let t = wts[i] * d2[i];
-                    if t <= 0.0 {
-                        continue;
-                    }
-                    last = i;
-                    if r < t {
-                        pick = Some(i);
-                        break;
-                    }
-                    r -= t;
-                }
-                pick.unwrap_or(last)
+                best.0
             } else {
                 rng.below(m)
             };
         }
         let new = pts[pick * d..(pick + 1) * d].to_vec();
-        for (b, &(a, e)) in blocks.iter().enumerate() {
-            let mut gap = 0.0;
-            for j in 0..d {
-                let v = new[j];
-                let g = (lo[b * d + j] - v).max(v - hi[b * d + j]).max(0.0);
-                gap += g * g;
-            }
-            if gap >= bmax[b] {
+        for g in 0..ng {
+            if box_gap2(&new, &glo[g * d..(g + 1) * d], &ghi[g * d..(g + 1) * d]) >= gmax[g] {
                 continue;
             }
-            let (mut s, mut mx) = (0.0, 0.0f64);
-            for i in a..e {
-                let t = dist2(&pts[i * d..(i + 1) * d], &new);
-                if t < d2[i] {
-                    d2[i] = t;
+            let bs = g * GROUP..((g + 1) * GROUP).min(nb);
+            for b in bs.clone() {
+                if box_gap2(&new, &lo[b * d..(b + 1) * d], &hi[b * d..(b + 1) * d]) >= bmax[b] {
+                    continue;
                 }
-                s += wts[i] * d2[i];
-                mx = mx.max(d2[i]);
+                let (a, e) = blocks[b];
+                let (mut s, mut mx) = (0.0, 0.0f64);
+                for i in a..e {
+                    let t = dist2(&pts[i * d..(i + 1) * d], &new);
+                    if t < d2[i] {
+                        d2[i] = t;
+                    }
+                    s += wts[i] * d2[i];
+                    mx = mx.max(d2[i]);
+                }
+                bsum[b] = s;
+                bmax[b] = mx;
             }
-            bsum[b] = s;
-            bmax[b] = mx;
+            gmax[g] = bs.map(|b| bmax[b]).fold(0.0, f64::max);
         }
         centres.extend_from_slice(&new);
     }
     centres
+}
+
+/// The candidate where `r` (uniform in [0, total of `bsum`)) falls when walking the weighted
+/// potentials `w d2` block by block; rounding at the end falls back to the last positive one.
+fn draw(mut r: f64, bsum: &[f64], blocks: &[(usize, usize)], w: &[f64], d2: &[f64]) -> usize {
+    let mut chosen = None;
+    let mut last_positive = 0;
+    for (b, &s) in bsum.iter().enumerate() {
+        if s <= 0.0 {
+            continue;
+        }
+        last_positive = b;
+        if r < s {
+            chosen = Some(b);
+            break;
+        }
+        r -= s;
+    }
+    let (a, e) = blocks[chosen.unwrap_or(last_positive)];
+    let mut last = a;
+    for i in a..e {
+        let t = w[i] * d2[i];
+        if t <= 0.0 {
+            continue;
+        }
+        last = i;
+        if r < t {
+            return i;
+        }
+        r -= t;
+    }
+    last
 }
 
 /// A static k-d tree answering the nearest and second-nearest point of a query (for Hamerly's
