@@ -99,7 +99,12 @@ fn export(args: &[String]) {
     let sd: Vec<f64> = (0..d)
         .map(|j| {
             let m = pts.iter().skip(j).step_by(d).sum::<f64>() / n0 as f64;
-            (pts.iter().skip(j).step_by(d).map(|v| (v - m) * (v - m)).sum::<f64>() / n0 as f64)
+            (pts.iter()
+                .skip(j)
+                .step_by(d)
+                .map(|v| (v - m) * (v - m))
+                .sum::<f64>()
+                / n0 as f64)
                 .sqrt()
         })
         .collect();
@@ -146,7 +151,10 @@ fn run(args: &[String]) {
 
 fn main() {
     // `cargo bench` appends `--bench`; ignore it.
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
     match args.first().map(String::as_str) {
         Some("export") => export(&args[1..]),
         Some("run") => run(&args[1..]),

@@ -751,7 +751,13 @@ impl Tree2 {
         Tree2 { d, pts, ids, nodes }
     }
 
-    fn build(points: &[f64], d: usize, ids: &mut [usize], lo: usize, nodes: &mut Vec<TNode>) -> usize {
+    fn build(
+        points: &[f64],
+        d: usize,
+        ids: &mut [usize],
+        lo: usize,
+        nodes: &mut Vec<TNode>,
+    ) -> usize {
         let me = nodes.len();
         let m = ids.len();
         if m <= TREE_LEAF {
@@ -823,7 +829,11 @@ impl Tree2 {
             return;
         }
         let diff = q[nd.dim] - nd.split;
-        let (near, far) = if diff < 0.0 { (nd.a, nd.b) } else { (nd.b, nd.a) };
+        let (near, far) = if diff < 0.0 {
+            (nd.a, nd.b)
+        } else {
+            (nd.b, nd.a)
+        };
         self.descend(near, q, best);
         if diff * diff < best.2 {
             self.descend(far, q, best);
@@ -924,7 +934,15 @@ fn scalable(
     // Bounds start at "unknown": the first assignment searches every point.
     let mut upper = vec![f64::INFINITY; n];
     let mut lower = vec![0.0; n];
-    hamerly_assign(points, d, &centres, &mut labels, &mut upper, &mut lower, threads);
+    hamerly_assign(
+        points,
+        d,
+        &centres,
+        &mut labels,
+        &mut upper,
+        &mut lower,
+        threads,
+    );
     let mut sums = vec![0.0; k * d];
     let mut sizes = vec![0usize; k];
     let mut delta = vec![0.0; k];
@@ -943,7 +961,12 @@ fn scalable(
         }
         if sizes.contains(&0) {
             let mut dists: Vec<f64> = (0..n)
-                .map(|i| dist2(&points[i * d..(i + 1) * d], &centres[labels[i] * d..(labels[i] + 1) * d]))
+                .map(|i| {
+                    dist2(
+                        &points[i * d..(i + 1) * d],
+                        &centres[labels[i] * d..(labels[i] + 1) * d],
+                    )
+                })
                 .collect();
             let before: Vec<usize> = labels.clone();
             let r = reseed_empty(points, d, &mut labels, &mut dists, &mut sums, &mut sizes);
@@ -1002,13 +1025,29 @@ fn scalable(
         if shift <= threshold {
             break;
         }
-        let changed = hamerly_assign(points, d, &centres, &mut labels, &mut upper, &mut lower, threads);
+        let changed = hamerly_assign(
+            points,
+            d,
+            &centres,
+            &mut labels,
+            &mut upper,
+            &mut lower,
+            threads,
+        );
         if changed == 0 {
             break;
         }
     }
     // Final assignment against the final centres, so labels, sizes and inertia are consistent.
-    hamerly_assign(points, d, &centres, &mut labels, &mut upper, &mut lower, threads);
+    hamerly_assign(
+        points,
+        d,
+        &centres,
+        &mut labels,
+        &mut upper,
+        &mut lower,
+        threads,
+    );
     let mut dists = vec![0.0; n];
     {
         let centres = &centres;
@@ -1144,172 +1183,187 @@ mod tests {
         use crate::core::nn::NearestIndex;
         use crate::core::rng::Rng;
 
-    /// Clusters the rows of `points` (n x d, row-major).
-    pub fn kmeans_ref(points: &[f64], d: usize, params: &KMeansParams) -> Result<KMeansFit, KMeansError> {
-        kmeans_with_progress_ref(points, d, params, &mut |_| {})
-    }
+        /// Clusters the rows of `points` (n x d, row-major).
+        pub fn kmeans_ref(
+            points: &[f64],
+            d: usize,
+            params: &KMeansParams,
+        ) -> Result<KMeansFit, KMeansError> {
+            kmeans_with_progress_ref(points, d, params, &mut |_| {})
+        }
 
-    /// [`kmeans`], reporting the fraction of restarts done (0 to 1) after each restart.
-    fn kmeans_with_progress_ref(
-        points: &[f64],
-        d: usize,
-        params: &KMeansParams,
-        progress: &mut dyn FnMut(f64),
-    ) -> Result<KMeansFit, KMeansError> {
-        let n = points.len() / d.max(1);
-        if params.k == 0 {
-            return Err(KMeansError::ZeroClusters);
-        }
-        if n < params.k {
-            return Err(KMeansError::NotEnoughSamples { k: params.k, n });
-        }
-        if let Some(i) = points.iter().position(|v| !v.is_finite()) {
-            return Err(KMeansError::NonFinite(i / d));
-        }
-        let mut rng = Rng::new(params.seed);
-        let mut best: Option<KMeansFit> = None;
-        let restarts = params.restarts.max(1);
-        for r in 0..restarts {
-            let fit = lloyd_ref(points, d, n, params, &mut rng);
-            if best.as_ref().is_none_or(|b| fit.inertia < b.inertia) {
-                best = Some(fit);
+        /// [`kmeans`], reporting the fraction of restarts done (0 to 1) after each restart.
+        fn kmeans_with_progress_ref(
+            points: &[f64],
+            d: usize,
+            params: &KMeansParams,
+            progress: &mut dyn FnMut(f64),
+        ) -> Result<KMeansFit, KMeansError> {
+            let n = points.len() / d.max(1);
+            if params.k == 0 {
+                return Err(KMeansError::ZeroClusters);
             }
-            progress((r + 1) as f64 / restarts as f64);
+            if n < params.k {
+                return Err(KMeansError::NotEnoughSamples { k: params.k, n });
+            }
+            if let Some(i) = points.iter().position(|v| !v.is_finite()) {
+                return Err(KMeansError::NonFinite(i / d));
+            }
+            let mut rng = Rng::new(params.seed);
+            let mut best: Option<KMeansFit> = None;
+            let restarts = params.restarts.max(1);
+            for r in 0..restarts {
+                let fit = lloyd_ref(points, d, n, params, &mut rng);
+                if best.as_ref().is_none_or(|b| fit.inertia < b.inertia) {
+                    best = Some(fit);
+                }
+                progress((r + 1) as f64 / restarts as f64);
+            }
+            Ok(best.expect("at least one restart"))
         }
-        Ok(best.expect("at least one restart"))
-    }
 
-    /// k-means++ seeding (Arthur and Vassilvitskii): the first centre uniformly, each next one with
-    /// probability proportional to the squared distance to the nearest centre chosen so far.
-    fn seed_plus_plus_ref(points: &[f64], d: usize, n: usize, k: usize, rng: &mut Rng) -> Vec<f64> {
-        let mut centres = Vec::with_capacity(k * d);
-        let first = rng.below(n);
-        centres.extend_from_slice(&points[first * d..(first + 1) * d]);
-        let mut d2: Vec<f64> = (0..n)
-            .map(|i| dist2(&points[i * d..(i + 1) * d], &centres[0..d]))
-            .collect();
-        for c in 1..k {
-            let total: f64 = d2.iter().sum();
-            let pick = if total > 0.0 {
-                let mut r = rng.uniform() * total;
-                let mut chosen = n - 1;
-                for (i, w) in d2.iter().enumerate() {
-                    if r < *w {
-                        chosen = i;
-                        break;
+        /// k-means++ seeding (Arthur and Vassilvitskii): the first centre uniformly, each next one with
+        /// probability proportional to the squared distance to the nearest centre chosen so far.
+        fn seed_plus_plus_ref(
+            points: &[f64],
+            d: usize,
+            n: usize,
+            k: usize,
+            rng: &mut Rng,
+        ) -> Vec<f64> {
+            let mut centres = Vec::with_capacity(k * d);
+            let first = rng.below(n);
+            centres.extend_from_slice(&points[first * d..(first + 1) * d]);
+            let mut d2: Vec<f64> = (0..n)
+                .map(|i| dist2(&points[i * d..(i + 1) * d], &centres[0..d]))
+                .collect();
+            for c in 1..k {
+                let total: f64 = d2.iter().sum();
+                let pick = if total > 0.0 {
+                    let mut r = rng.uniform() * total;
+                    let mut chosen = n - 1;
+                    for (i, w) in d2.iter().enumerate() {
+                        if r < *w {
+                            chosen = i;
+                            break;
+                        }
+                        r -= w;
                     }
-                    r -= w;
-                }
-                chosen
-            } else {
-                // Every point sits on a centre already: duplicates only, pick uniformly.
-                rng.below(n)
-            };
-            centres.extend_from_slice(&points[pick * d..(pick + 1) * d]);
-            let new = &centres[c * d..(c + 1) * d];
-            for (i, w) in d2.iter_mut().enumerate() {
-                let s = dist2(&points[i * d..(i + 1) * d], new);
-                if s < *w {
-                    *w = s;
+                    chosen
+                } else {
+                    // Every point sits on a centre already: duplicates only, pick uniformly.
+                    rng.below(n)
+                };
+                centres.extend_from_slice(&points[pick * d..(pick + 1) * d]);
+                let new = &centres[c * d..(c + 1) * d];
+                for (i, w) in d2.iter_mut().enumerate() {
+                    let s = dist2(&points[i * d..(i + 1) * d], new);
+                    if s < *w {
+                        *w = s;
+                    }
                 }
             }
+            centres
         }
-        centres
-    }
 
-    fn lloyd_ref(points: &[f64], d: usize, n: usize, p: &KMeansParams, rng: &mut Rng) -> KMeansFit {
-        let k = p.k;
-        let mut centres = seed_plus_plus_ref(points, d, n, k, rng);
-        let mut labels = vec![0usize; n];
-        let mut dists = vec![0.0; n];
-        let mut sums = vec![0.0; k * d];
-        let mut sizes = vec![0usize; k];
-        let mut reseeded = 0;
-        let mut iterations = 0;
-        for it in 0..p.max_iter.max(1) {
-            iterations = it + 1;
+        fn lloyd_ref(
+            points: &[f64],
+            d: usize,
+            n: usize,
+            p: &KMeansParams,
+            rng: &mut Rng,
+        ) -> KMeansFit {
+            let k = p.k;
+            let mut centres = seed_plus_plus_ref(points, d, n, k, rng);
+            let mut labels = vec![0usize; n];
+            let mut dists = vec![0.0; n];
+            let mut sums = vec![0.0; k * d];
+            let mut sizes = vec![0usize; k];
+            let mut reseeded = 0;
+            let mut iterations = 0;
+            for it in 0..p.max_iter.max(1) {
+                iterations = it + 1;
+                let index = NearestIndex::new(&centres, d);
+                for i in 0..n {
+                    let (c, s) = index
+                        .nearest(&points[i * d..(i + 1) * d])
+                        .expect("k >= 1 centres");
+                    labels[i] = c;
+                    dists[i] = s;
+                }
+                sums.iter_mut().for_each(|s| *s = 0.0);
+                sizes.iter_mut().for_each(|s| *s = 0);
+                for i in 0..n {
+                    let c = labels[i];
+                    sizes[c] += 1;
+                    for j in 0..d {
+                        sums[c * d + j] += points[i * d + j];
+                    }
+                }
+                // Re-seed empty clusters at the points farthest from their centres, taking each such point
+                // out of a cluster that keeps at least one other point.
+                for c in 0..k {
+                    if sizes[c] > 0 {
+                        continue;
+                    }
+                    let mut far = None;
+                    let mut far_d = 0.0;
+                    for i in 0..n {
+                        if sizes[labels[i]] > 1 && dists[i] > far_d {
+                            far_d = dists[i];
+                            far = Some(i);
+                        }
+                    }
+                    if let Some(i) = far {
+                        let old = labels[i];
+                        sizes[old] -= 1;
+                        for j in 0..d {
+                            sums[old * d + j] -= points[i * d + j];
+                            sums[c * d + j] = points[i * d + j];
+                        }
+                        sizes[c] = 1;
+                        labels[i] = c;
+                        dists[i] = 0.0;
+                        reseeded += 1;
+                    }
+                }
+                let mut shift: f64 = 0.0;
+                for c in 0..k {
+                    if sizes[c] == 0 {
+                        continue;
+                    }
+                    for j in 0..d {
+                        let v = sums[c * d + j] / sizes[c] as f64;
+                        shift = shift.max((v - centres[c * d + j]).powi(2));
+                        centres[c * d + j] = v;
+                    }
+                }
+                if shift <= p.tol {
+                    break;
+                }
+            }
+            // Final assignment against the final centres, so labels, sizes and inertia are consistent.
             let index = NearestIndex::new(&centres, d);
+            sizes.iter_mut().for_each(|s| *s = 0);
+            let mut inertia = 0.0;
             for i in 0..n {
                 let (c, s) = index
                     .nearest(&points[i * d..(i + 1) * d])
                     .expect("k >= 1 centres");
                 labels[i] = c;
-                dists[i] = s;
-            }
-            sums.iter_mut().for_each(|s| *s = 0.0);
-            sizes.iter_mut().for_each(|s| *s = 0);
-            for i in 0..n {
-                let c = labels[i];
                 sizes[c] += 1;
-                for j in 0..d {
-                    sums[c * d + j] += points[i * d + j];
-                }
+                inertia += s;
             }
-            // Re-seed empty clusters at the points farthest from their centres, taking each such point
-            // out of a cluster that keeps at least one other point.
-            for c in 0..k {
-                if sizes[c] > 0 {
-                    continue;
-                }
-                let mut far = None;
-                let mut far_d = 0.0;
-                for i in 0..n {
-                    if sizes[labels[i]] > 1 && dists[i] > far_d {
-                        far_d = dists[i];
-                        far = Some(i);
-                    }
-                }
-                if let Some(i) = far {
-                    let old = labels[i];
-                    sizes[old] -= 1;
-                    for j in 0..d {
-                        sums[old * d + j] -= points[i * d + j];
-                        sums[c * d + j] = points[i * d + j];
-                    }
-                    sizes[c] = 1;
-                    labels[i] = c;
-                    dists[i] = 0.0;
-                    reseeded += 1;
-                }
-            }
-            let mut shift: f64 = 0.0;
-            for c in 0..k {
-                if sizes[c] == 0 {
-                    continue;
-                }
-                for j in 0..d {
-                    let v = sums[c * d + j] / sizes[c] as f64;
-                    shift = shift.max((v - centres[c * d + j]).powi(2));
-                    centres[c * d + j] = v;
-                }
-            }
-            if shift <= p.tol {
-                break;
+            KMeansFit {
+                d,
+                centres,
+                labels,
+                sizes,
+                inertia,
+                iterations,
+                reseeded,
             }
         }
-        // Final assignment against the final centres, so labels, sizes and inertia are consistent.
-        let index = NearestIndex::new(&centres, d);
-        sizes.iter_mut().for_each(|s| *s = 0);
-        let mut inertia = 0.0;
-        for i in 0..n {
-            let (c, s) = index
-                .nearest(&points[i * d..(i + 1) * d])
-                .expect("k >= 1 centres");
-            labels[i] = c;
-            sizes[c] += 1;
-            inertia += s;
-        }
-        KMeansFit {
-            d,
-            centres,
-            labels,
-            sizes,
-            inertia,
-            iterations,
-            reseeded,
-        }
-    }
-
     }
 
     fn gaussian(n: usize, d: usize, seed: u64) -> Vec<f64> {
@@ -1350,7 +1404,13 @@ mod tests {
             (gaussian(3000, 3, 2), 3, 20, 5, 100),
             (gaussian(12_000, 3, 7), 3, 300, 2, 15),
             (gaussian(5000, 6, 8), 6, 40, 1, 100),
-            (vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0], 2, 5, 5, 100),
+            (
+                vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+                2,
+                5,
+                5,
+                100,
+            ),
         ];
         for (pts, d, k, restarts, max_iter) in cases {
             let p = KMeansParams {
@@ -1362,7 +1422,15 @@ mod tests {
             };
             let want = reference::kmeans_ref(&pts, d, &p).unwrap();
             for threads in [1, 2, 3] {
-                let got = kmeans(&pts, d, &KMeansParams { threads, ..p.clone() }).unwrap();
+                let got = kmeans(
+                    &pts,
+                    d,
+                    &KMeansParams {
+                        threads,
+                        ..p.clone()
+                    },
+                )
+                .unwrap();
                 assert_eq!(got, want, "k = {k}, {threads} threads");
             }
         }
@@ -1373,14 +1441,33 @@ mod tests {
     #[test]
     fn scalable_seeding_recovers_separated_blobs() {
         let truth: Vec<Vec<f64>> = (0..8)
-            .map(|b| vec![10.0 * (b & 1) as f64, 10.0 * ((b >> 1) & 1) as f64, 10.0 * (b >> 2) as f64])
+            .map(|b| {
+                vec![
+                    10.0 * (b & 1) as f64,
+                    10.0 * ((b >> 1) & 1) as f64,
+                    10.0 * (b >> 2) as f64,
+                ]
+            })
             .collect();
         let pts = blobs(&truth, 400, 5);
         for seed in 0..5 {
-            let fit = kmeans(&pts, 3, &KMeansParams { restarts: 1, ..scalable(8, seed) }).unwrap();
+            let fit = kmeans(
+                &pts,
+                3,
+                &KMeansParams {
+                    restarts: 1,
+                    ..scalable(8, seed)
+                },
+            )
+            .unwrap();
             for (b, c) in truth.iter().enumerate() {
                 let label = fit.labels[b * 400];
-                assert!(fit.labels[b * 400..(b + 1) * 400].iter().all(|&l| l == label), "seed {seed}");
+                assert!(
+                    fit.labels[b * 400..(b + 1) * 400]
+                        .iter()
+                        .all(|&l| l == label),
+                    "seed {seed}"
+                );
                 assert_eq!(fit.sizes[label], 400, "seed {seed}");
                 let centre = &fit.centres[label * 3..label * 3 + 3];
                 assert!(dist2(centre, c).sqrt() < 0.05, "{centre:?} vs {c:?}");
@@ -1394,13 +1481,54 @@ mod tests {
     #[test]
     fn scalable_fits_are_deterministic_whatever_the_threads() {
         let pts = gaussian(20_000, 3, 11);
-        let p = KMeansParams { restarts: 2, ..scalable(400, 4) };
-        let one = kmeans(&pts, 3, &KMeansParams { threads: 1, ..p.clone() }).unwrap();
-        assert_eq!(one, kmeans(&pts, 3, &KMeansParams { threads: 1, ..p.clone() }).unwrap());
+        let p = KMeansParams {
+            restarts: 2,
+            ..scalable(400, 4)
+        };
+        let one = kmeans(
+            &pts,
+            3,
+            &KMeansParams {
+                threads: 1,
+                ..p.clone()
+            },
+        )
+        .unwrap();
+        assert_eq!(
+            one,
+            kmeans(
+                &pts,
+                3,
+                &KMeansParams {
+                    threads: 1,
+                    ..p.clone()
+                }
+            )
+            .unwrap()
+        );
         for threads in [2, 3] {
-            assert_eq!(one, kmeans(&pts, 3, &KMeansParams { threads, ..p.clone() }).unwrap());
+            assert_eq!(
+                one,
+                kmeans(
+                    &pts,
+                    3,
+                    &KMeansParams {
+                        threads,
+                        ..p.clone()
+                    }
+                )
+                .unwrap()
+            );
         }
-        let other = kmeans(&pts, 3, &KMeansParams { seed: 5, ..p.clone() }).unwrap();
+        let other = kmeans(
+            &pts,
+            3,
+            &KMeansParams {
+                seed: 5,
+                ..p.clone()
+            },
+        )
+        .unwrap();
         assert_ne!(one.centres, other.centres);
     }
 
@@ -1410,10 +1538,28 @@ mod tests {
     fn scalable_lloyd_stops_early_on_a_converged_problem() {
         let truth: Vec<Vec<f64>> = (0..4).map(|b| vec![10.0 * b as f64, 0.0]).collect();
         let pts = blobs(&truth, 300, 1);
-        let fit = kmeans(&pts, 2, &KMeansParams { restarts: 1, max_iter: 100, ..scalable(4, 0) }).unwrap();
+        let fit = kmeans(
+            &pts,
+            2,
+            &KMeansParams {
+                restarts: 1,
+                max_iter: 100,
+                ..scalable(4, 0)
+            },
+        )
+        .unwrap();
         assert!(fit.iterations <= 5, "{} iterations", fit.iterations);
         let pts = gaussian(20_000, 3, 3);
-        let fit = kmeans(&pts, 3, &KMeansParams { restarts: 1, max_iter: 300, ..scalable(200, 0) }).unwrap();
+        let fit = kmeans(
+            &pts,
+            3,
+            &KMeansParams {
+                restarts: 1,
+                max_iter: 300,
+                ..scalable(200, 0)
+            },
+        )
+        .unwrap();
         assert!(fit.iterations < 300, "{} iterations", fit.iterations);
     }
 
@@ -1423,13 +1569,24 @@ mod tests {
     #[test]
     fn scalable_labels_are_nearest_centres() {
         let pts = gaussian(10_000, 3, 9);
-        let fit = kmeans(&pts, 3, &KMeansParams { restarts: 1, ..scalable(300, 2) }).unwrap();
+        let fit = kmeans(
+            &pts,
+            3,
+            &KMeansParams {
+                restarts: 1,
+                ..scalable(300, 2)
+            },
+        )
+        .unwrap();
         let index = NearestIndex::new(&fit.centres, 3);
         let mut inertia = 0.0;
         for (i, p) in pts.chunks_exact(3).enumerate() {
             let (c, s) = index.nearest(p).unwrap();
             let own = dist2(p, &fit.centres[fit.labels[i] * 3..fit.labels[i] * 3 + 3]);
-            assert!(own <= s * (1.0 + 1e-12) + 1e-300, "point {i}: {own} vs {s} at {c}");
+            assert!(
+                own <= s * (1.0 + 1e-12) + 1e-300,
+                "point {i}: {own} vs {s} at {c}"
+            );
             inertia += own;
         }
         assert!((inertia - fit.inertia).abs() <= 1e-9 * inertia);
@@ -1442,7 +1599,8 @@ mod tests {
         let cs = gaussian(700, 3, 1);
         let tree = Tree2::new(&cs, 3);
         for q in gaussian(500, 3, 2).chunks_exact(3) {
-            let mut all: Vec<(f64, usize)> = cs.chunks_exact(3).map(|c| dist2(c, q)).zip(0..).collect();
+            let mut all: Vec<(f64, usize)> =
+                cs.chunks_exact(3).map(|c| dist2(c, q)).zip(0..).collect();
             all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             let (i, d1, d2) = tree.nearest2(q);
             assert_eq!((i, d1, d2), (all[0].1, all[0].0, all[1].0));
