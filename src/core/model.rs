@@ -56,10 +56,10 @@ pub struct TrainParams {
     pub kmeans_restarts: usize,
     /// Lloyd iterations per restart at most.
     pub kmeans_max_iter: usize,
-    /// The k-means algorithm: `scalable` (k-means|| seeding, Hamerly-accelerated Lloyd stopping
-    /// on a relative tolerance, all cores) or `classic` (k-means++ seeding, Lloyd to an absolute
-    /// tolerance: every model trained before the choice existed, which is what a stored value
-    /// without the field means).
+    /// The k-means algorithm: `classic` (the default: k-means++ seeding, Lloyd to an absolute
+    /// tolerance; every model trained before the choice existed, which is what a stored value
+    /// without the field means) or `scalable` (k-means|| seeding, Hamerly-accelerated Lloyd
+    /// stopping on a relative tolerance, all cores).
     #[serde(default = "KMeansAlgorithm::legacy")]
     pub kmeans_algorithm: KMeansAlgorithm,
     /// Seed of every random choice in training.
@@ -94,7 +94,7 @@ impl Default for TrainParams {
 }
 
 /// The k-means algorithm of new trainings (docs/decisions.md, "k-means default").
-pub const DEFAULT_KMEANS_ALGORITHM: KMeansAlgorithm = KMeansAlgorithm::Scalable;
+pub const DEFAULT_KMEANS_ALGORITHM: KMeansAlgorithm = KMeansAlgorithm::Classic;
 
 /// A parameter that is wrong whatever the data.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]

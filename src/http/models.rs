@@ -47,9 +47,9 @@ pub struct TrainRequest {
     /// Lloyd iterations per restart at most (default 100), 1 to 10,000.
     #[schema(minimum = 1, maximum = 10000)]
     pub kmeans_max_iter: Option<usize>,
-    /// `scalable` (default: k-means|| seeding, Lloyd with Hamerly's bounds until the centres
-    /// move less than 1e-4 of the points' variance) or `classic` (k-means++ seeding, Lloyd to an
-    /// absolute tolerance of 1e-12: the models trained before the choice existed).
+    /// `classic` (default: k-means++ seeding, Lloyd to an absolute tolerance of 1e-12, as every
+    /// model before the choice existed) or `scalable` (k-means|| seeding, Lloyd with Hamerly's
+    /// bounds until the centres move less than 1e-4 of the points' variance; far faster at large k).
     #[schema(value_type = Option<KMeansAlgorithmDoc>)]
     pub kmeans_algorithm: Option<KMeansAlgorithm>,
     /// Seed of every random choice in training (default 0).
@@ -84,9 +84,9 @@ enum FeatureEncodingDoc {
 #[allow(dead_code)]
 #[serde(rename_all = "lowercase")]
 enum KMeansAlgorithmDoc {
-    /// k-means|| seeding, Hamerly-accelerated Lloyd, relative tolerance (the default).
+    /// k-means|| seeding, Hamerly-accelerated Lloyd, relative tolerance.
     Scalable,
-    /// k-means++ seeding, Lloyd to an absolute tolerance (models trained before issue 9).
+    /// k-means++ seeding, Lloyd to an absolute tolerance (the default; models before issue 9).
     Classic,
 }
 
