@@ -112,8 +112,8 @@ fn export(args: &[String]) {
     let mut rng = Rng::new(20_26);
     for _ in 1..tile {
         for p in pts.chunks_exact(d) {
-            for j in 0..d {
-                all.push(p[j] + rng.gauss(jitter * sd[j]));
+            for (v, s) in p.iter().zip(&sd) {
+                all.push(v + rng.gauss(jitter * s));
             }
         }
     }

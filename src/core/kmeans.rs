@@ -343,9 +343,9 @@ fn lloyd(
     assign_nearest(points, d, &index, &mut labels, &mut dists, threads);
     sizes.iter_mut().for_each(|s| *s = 0);
     let mut inertia = 0.0;
-    for i in 0..n {
-        sizes[labels[i]] += 1;
-        inertia += dists[i];
+    for (&l, &s) in labels.iter().zip(&dists) {
+        sizes[l] += 1;
+        inertia += s;
     }
     KMeansFit {
         d,
@@ -972,11 +972,12 @@ fn scalable(
             let r = reseed_empty(points, d, &mut labels, &mut dists, &mut sums, &mut sizes);
             if r > 0 {
                 reseeded += r;
-                for i in 0..n {
-                    if labels[i] != before[i] {
+                for (((l, b), u), lw) in labels.iter().zip(&before).zip(&mut upper).zip(&mut lower)
+                {
+                    if l != b {
                         // The point is its new centre: distance 0; its second-closest is unknown.
-                        upper[i] = 0.0;
-                        lower[i] = 0.0;
+                        *u = 0.0;
+                        *lw = 0.0;
                     }
                 }
             }
@@ -1064,9 +1065,9 @@ fn scalable(
     }
     sizes.iter_mut().for_each(|s| *s = 0);
     let mut inertia = 0.0;
-    for i in 0..n {
-        sizes[labels[i]] += 1;
-        inertia += dists[i];
+    for (&l, &s) in labels.iter().zip(&dists) {
+        sizes[l] += 1;
+        inertia += s;
     }
     KMeansFit {
         d,
