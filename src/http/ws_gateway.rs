@@ -152,9 +152,12 @@ async fn connection(state: Arc<AppState>, info: TokenInfo, mut socket: WebSocket
 /// The loop of an attached stream, until the gateway closes it or goes away.
 async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocket) {
     let mut shutdown = state.shutdown.clone();
+    // One future for the whole connection (not one per message).
+    let stop = stopped(&mut shutdown);
+    tokio::pin!(stop);
     loop {
         let msg = tokio::select! {
-            _ = stopped(&mut shutdown) => {
+            _ = &mut stop => {
                 state.hub.flush().await;
                 close_with(socket, close::GOING_AWAY, "the service is shutting down; resume later").await;
                 return;

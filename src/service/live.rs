@@ -31,6 +31,8 @@ pub const FLUSH_EVERY: Duration = Duration::from_millis(250);
 /// Pending estimates that make the writer store at once (a burst, e.g. resumed gateways
 /// replaying what they kept).
 const FLUSH_AT: usize = 1 << 16;
+/// How often the writer takes what is queued.
+const DRAIN_EVERY: Duration = Duration::from_millis(10);
 /// How long [`LiveHub::flush`] waits for the writer at most.
 pub const FLUSH_WAIT: Duration = Duration::from_secs(10);
 
@@ -173,6 +175,8 @@ pub struct LiveHub {
     latest: RwLock<HashMap<i64, Position>>,
     streams: Mutex<HashMap<String, Arc<Mutex<StreamCore>>>>,
     writer: mpsc::Sender<WriterMsg>,
+    /// Wakes the writer for a flush request.
+    wake: Arc<tokio::sync::Notify>,
     generation: std::sync::atomic::AtomicU64,
     /// The hub's clock (lateness, shedding).
     epoch: std::time::Instant,
@@ -206,12 +210,28 @@ impl LiveHub {
     ) -> (Arc<LiveHub>, tokio::task::JoinHandle<()>) {
         let (live, _) = broadcast::channel(LIVE_CAPACITY);
         let (writer, rx) = mpsc::channel(WRITER_QUEUE);
-        let handle = tokio::spawn(run_writer(store, rx, metrics));
+        // The writer runs on a thread of its own (a blocking-pool thread with its own
+        // single-threaded runtime): as one task among a thousand busy connection tasks it would
+        // get a turn only once per round of the workers' run queues, which under load is longer
+        // than its queue lasts.
+        let wake = Arc::new(tokio::sync::Notify::new());
+        let writer_wake = wake.clone();
+        let handle =
+            tokio::task::spawn_blocking(
+                move || match tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                {
+                    Ok(rt) => rt.block_on(run_writer(store, rx, writer_wake, metrics)),
+                    Err(e) => tracing::error!(error = %e, "the estimate writer could not start"),
+                },
+            );
         let hub = LiveHub {
             live,
             latest: RwLock::new(latest.into_iter().map(|p| (p.subject_id, p)).collect()),
             streams: Mutex::new(HashMap::new()),
             writer,
+            wake,
             generation: std::sync::atomic::AtomicU64::new(1),
             epoch: std::time::Instant::now(),
             last_shed_ms: std::sync::atomic::AtomicU64::new(0),
@@ -317,6 +337,7 @@ impl LiveHub {
         let (tx, rx) = oneshot::channel();
         let wait = async {
             if self.writer.send(WriterMsg::Flush(tx)).await.is_ok() {
+                self.wake.notify_one();
                 let _ = rx.await;
             }
         };
@@ -393,41 +414,46 @@ impl Batch {
 /// with the stream's checkpoint in one transaction, and only then advances the streams'
 /// `durable` counters. A failed store is kept and retried with the next one (its estimates
 /// are never reported durable before they are stored, and nothing after them either).
-async fn run_writer(store: Store, mut rx: mpsc::Receiver<WriterMsg>, metrics: Arc<Metrics>) {
+async fn run_writer(
+    store: Store,
+    mut rx: mpsc::Receiver<WriterMsg>,
+    wake: Arc<tokio::sync::Notify>,
+    metrics: Arc<Metrics>,
+) {
     let mut pending: HashMap<i64, Pending> = HashMap::new();
     let mut n_pending = 0usize;
-    let mut tick = tokio::time::interval(FLUSH_EVERY);
+    // The queue is drained on a short tick, never awaited: a receiver parked on the queue would
+    // be woken (a futex call and a context switch) by every one of 100,000 sends a second.
+    // Flush requests wake it at once.
+    let mut tick = tokio::time::interval(DRAIN_EVERY);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut stored_at = tokio::time::Instant::now();
     let mut closed = false;
     while !closed {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = wake.notified() => {}
+        }
         let mut waiting: Vec<oneshot::Sender<()>> = Vec::new();
-        let flush = tokio::select! {
-            m = rx.recv() => match m {
-                Some(WriterMsg::Unit(u)) => {
-                    n_pending += add(&mut pending, u);
-                    n_pending >= FLUSH_AT
-                }
-                Some(WriterMsg::Flush(tx)) => {
-                    waiting.push(tx);
-                    // Everything queued before the flush request goes into this store.
-                    while let Ok(m) = rx.try_recv() {
-                        match m {
-                            WriterMsg::Unit(u) => n_pending += add(&mut pending, u),
-                            WriterMsg::Flush(tx) => waiting.push(tx),
-                        }
-                    }
-                    true
-                }
-                None => {
+        loop {
+            match rx.try_recv() {
+                Ok(WriterMsg::Unit(u)) => n_pending += add(&mut pending, u),
+                Ok(WriterMsg::Flush(tx)) => waiting.push(tx),
+                Err(mpsc::error::TryRecvError::Empty) => break,
+                Err(mpsc::error::TryRecvError::Disconnected) => {
                     closed = true;
-                    true
+                    break;
                 }
-            },
-            _ = tick.tick() => !pending.is_empty(),
-        };
-        if !flush {
+            }
+        }
+        let due = closed
+            || !waiting.is_empty()
+            || n_pending >= FLUSH_AT
+            || (!pending.is_empty() && stored_at.elapsed() >= FLUSH_EVERY);
+        if !due {
             continue;
         }
+        stored_at = tokio::time::Instant::now();
         let batch = take_batch(&mut pending);
         n_pending = 0;
         // A failed store is retried (every second, alone) until it succeeds: its estimates are
