@@ -114,15 +114,11 @@ struct Fast {
 
 /// A field that may be absent, `null` or a value (an `Option` cannot tell the first two apart,
 /// and the full parser refuses a `null` where a field does not belong).
+#[derive(Default)]
 enum Field<T> {
+    #[default]
     Absent,
     Given(Option<T>),
-}
-
-impl<T> Default for Field<T> {
-    fn default() -> Self {
-        Field::Absent
-    }
 }
 
 impl<'de, T: Deserialize<'de>> Deserialize<'de> for Field<T> {
@@ -555,7 +551,7 @@ mod tests {
                 r#"{{"type":"samples","samples":[{{"type":"open","t":1,"orientations":[{q}]}}]}}"#
             ),
             format!(r#"{{"type":"sample","t":1,"t":2,"orientations":[{q}]}}"#),
-            format!(r#"{{"type":"sample","t":1,"orientations":[{{"quat":[1,0,0]}}]}}"#),
+            r#"{"type":"sample","t":1,"orientations":[{"quat":[1,0,0]}]}"#.to_string(),
             r#"{"type":"open","subject_id":1}"#.to_string(),
             r#"{"type":"nope"}"#.to_string(),
             r#"not json"#.to_string(),
