@@ -7,7 +7,6 @@
 //!
 //! `cargo bench --bench history [-- --estimates N --repeat R]`
 
-use posetrack::core::metrics::downsample_indices;
 use posetrack::http::{Server, ServerConfig};
 use posetrack::storage::{BlockWrite, Packed, Store};
 use serde_json::{Value, json};
@@ -129,10 +128,7 @@ async fn main() {
     let mut times = Vec::new();
     for _ in 0..repeat {
         let t = Instant::now();
-        let (total, rows) = store
-            .track(sid, None, None, None, |k| downsample_indices(k, 1000))
-            .await
-            .unwrap();
+        let (total, rows) = store.track(sid, None, None, None, 1000).await.unwrap();
         times.push(t.elapsed().as_secs_f64() * 1e3);
         assert_eq!((total, rows.len()), (n, 1000));
     }

@@ -3,7 +3,6 @@
 use super::auth::Auth;
 use super::error::{ApiError, ApiResult, ErrorBody};
 use super::extract::{ApiPath, ApiQuery};
-use crate::core::metrics::downsample_indices;
 use crate::service::AppState;
 use crate::service::live::Position;
 use crate::storage::Role;
@@ -121,9 +120,7 @@ pub async fn track(
     state.hub.flush().await;
     let (total, rows) = state
         .store
-        .track(id, q.stream_id.as_deref(), q.from, q.to, |n| {
-            downsample_indices(n, max_points)
-        })
+        .track(id, q.stream_id.as_deref(), q.from, q.to, max_points)
         .await?;
     let points = rows
         .iter()

@@ -15,6 +15,7 @@
 //! and two index entries per block (see BENCHMARKS.md for the measured disk per estimate).
 
 use super::{Result, Store, StoreError, now_ms};
+use crate::core::metrics::downsample_indices;
 use serde::{Deserialize, Serialize};
 use sqlx::{AssertSqlSafe, Row};
 use std::collections::HashMap;
@@ -192,9 +193,28 @@ impl Range {
         q
     }
 
-    /// Whether every estimate of a block with these times is in range.
-    fn holds(&self, t_first: f64, t_last: f64) -> bool {
-        self.from.is_none_or(|f| t_first >= f) && self.to.is_none_or(|t| t_last <= t)
+    /// The condition of a block wholly in range (only the given bounds), with its parameters
+    /// bound by [`Range::bind_interior`] after those of the clause.
+    fn interior(&self) -> String {
+        match (self.from, self.to) {
+            (None, None) => "1".into(),
+            (Some(_), None) => "t_first >= ?".into(),
+            (None, Some(_)) => "t_last <= ?".into(),
+            (Some(_), Some(_)) => "(t_first >= ? AND t_last <= ?)".into(),
+        }
+    }
+
+    fn bind_interior<'q>(
+        &self,
+        mut q: sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
+    ) -> sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
+        if let Some(f) = self.from {
+            q = q.bind(f);
+        }
+        if let Some(t) = self.to {
+            q = q.bind(t);
+        }
+        q
     }
 
     fn contains(&self, t: f64) -> bool {
@@ -331,12 +351,13 @@ impl Store {
     }
 
     /// A subject's estimates with `from <= t <= to` (each bound optional), optionally of one
-    /// stream, in time order (blocks by `t_first`, then seq), thinned to the indices `pick(total)`
-    /// returns (ascending). Returns the total in range and the picked rows.
+    /// stream, in time order (blocks by `t_first`, then seq), thinned to at most `max_points` by
+    /// [`downsample_indices`]. Returns the total in range and the picked rows.
     ///
-    /// Served by the covering index `(subject_id, t_first, t_last, n)`: the total is a sum over
-    /// index entries (blocks wholly inside the range) plus the estimates of the few blocks that
-    /// straddle a bound; the picked rows come from the blocks that hold them. Memory is bounded
+    /// Served by the covering index `(subject_id, t_first, t_last, n, stream)`: the total is a sum
+    /// over index entries (blocks wholly inside the range) plus the estimates of the few blocks
+    /// that straddle a bound; a window sum picks the blocks that hold the answer, and only those
+    /// are read. Memory is bounded
     /// by what is picked and the straddling blocks, not by the history's length; the count and
     /// the rows read the same blocks (those up to the largest block id at the start).
     pub async fn track(
@@ -345,7 +366,7 @@ impl Store {
         stream_id: Option<&str>,
         from: Option<f64>,
         to: Option<f64>,
-        pick: impl FnOnce(usize) -> Vec<usize>,
+        max_points: usize,
     ) -> Result<(usize, Vec<EstimateRow>)> {
         use futures_util::TryStreamExt;
         let stream = match stream_id {
@@ -377,55 +398,93 @@ impl Store {
             max_id,
         };
         let w = range.clause();
-        // Blocks wholly in range count by their n; the straddling ones are read.
-        let mut total: usize = 0;
+        // The count: SQLite sums n over the blocks wholly in range (an index-only aggregate); the
+        // few blocks that straddle a bound are read and counted estimate by estimate.
+        let interior = range.interior();
+        let sum_sql =
+            format!("SELECT COALESCE(SUM(n), 0) FROM estimate_blocks WHERE {w} AND {interior}");
+        let inner: i64 = range
+            .bind_interior(range.bind(sqlx::query(AssertSqlSafe(sum_sql))))
+            .fetch_one(&self.pool)
+            .await?
+            .get(0);
+        let mut total = inner as usize;
         let mut straddling: HashMap<i64, Vec<usize>> = HashMap::new();
-        {
-            let sql = format!("SELECT id, n, t_first, t_last FROM estimate_blocks WHERE {w}");
-            let mut rows = range
-                .bind(sqlx::query(AssertSqlSafe(sql)))
-                .fetch(&self.pool);
-            let mut edge = Vec::new();
-            while let Some(r) = rows.try_next().await? {
-                let (id, n, t0, t1): (i64, i64, f64, f64) =
-                    (r.get(0), r.get(1), r.get(2), r.get(3));
-                if range.holds(t0, t1) {
-                    total += n as usize;
-                } else {
-                    edge.push(id);
-                }
-            }
-            drop(rows);
+        // Estimates of the straddling blocks outside the range (C below).
+        let mut short = 0usize;
+        if range.from.is_some() || range.to.is_some() {
+            let edge_sql = format!("SELECT id FROM estimate_blocks WHERE {w} AND NOT ({interior})");
+            let edge: Vec<i64> = range
+                .bind_interior(range.bind(sqlx::query(AssertSqlSafe(edge_sql))))
+                .fetch_all(&self.pool)
+                .await?
+                .iter()
+                .map(|r| r.get(0))
+                .collect();
             for (id, _, _, est) in self.blocks_by_id(&edge).await? {
                 let inside: Vec<usize> = (0..est.len())
                     .filter(|&i| range.contains(est[i].t))
                     .collect();
                 total += inside.len();
+                short += est.len() - inside.len();
                 straddling.insert(id, inside);
             }
         }
-        let wanted = pick(total);
+        let wanted = downsample_indices(total, max_points);
         if wanted.is_empty() {
             return Ok((total, Vec::new()));
         }
-        // Which block (and which of its in-range estimates) holds each wanted index.
+        // Which block (and which of its in-range estimates) holds each wanted index. SQLite sums
+        // the blocks' n in order (`cum`) and returns only the blocks that may hold a wanted
+        // index, plus every straddling block: with `corr` the out-of-range estimates of the
+        // straddling blocks before it, a block holds the in-range indices from cum - n - corr
+        // on, inside [cum - n - C, cum) for C = `short`. The wanted indices are
+        // downsample_indices' p_k = (k span + h) / steps (integer division), and the smallest k
+        // with p_k >= a is ceil((a steps - h) / span); the block may hold one iff that k < m
+        // and its p_k < cum.
         let mut need: Vec<(i64, Vec<usize>)> = Vec::new();
         {
+            let all = wanted.len() == total;
+            let m = wanted.len() as i64;
+            let span = total as i64 - 1;
+            let steps = (m - 1).max(1);
+            let h = steps / 2;
+            let c = short as i64;
+            let filter = if all {
+                "1".to_string()
+            } else {
+                let k0 = format!(
+                    "((MAX(MAX(cum - n - {c}, 0) * {steps} - {h}, 0) + {span} - 1) / {span})"
+                );
+                format!("({k0} < {m} AND ({k0} * {span} + {h}) / {steps} < cum)")
+            };
+            let ids: Vec<String> = straddling.keys().map(|i| i.to_string()).collect();
             let sql = format!(
-                "SELECT id, n FROM estimate_blocks WHERE {w} ORDER BY subject_id, t_first, t_last, n, stream, id"
+                "SELECT id, n, cum FROM (SELECT id, n, SUM(n) OVER (ORDER BY subject_id, t_first, \
+                 t_last, n, stream, id ROWS UNBOUNDED PRECEDING) AS cum \
+                 FROM estimate_blocks WHERE {w}) WHERE {filter} OR id IN ({}) ORDER BY cum",
+                if ids.is_empty() {
+                    "NULL".to_string()
+                } else {
+                    ids.join(", ")
+                }
             );
             let mut rows = range
                 .bind(sqlx::query(AssertSqlSafe(sql)))
                 .fetch(&self.pool);
             let mut next = wanted.iter().copied().peekable();
-            let mut base = 0usize;
+            let mut corr = 0usize;
             while next.peek().is_some() {
                 let Some(r) = rows.try_next().await? else {
                     break;
                 };
-                let (id, n): (i64, i64) = (r.get(0), r.get(1));
+                let (id, n, cum): (i64, i64, i64) = (r.get(0), r.get(1), r.get(2));
+                let base = cum as usize - n as usize - corr;
                 let k = match straddling.get(&id) {
-                    Some(inside) => inside.len(),
+                    Some(inside) => {
+                        corr += n as usize - inside.len();
+                        inside.len()
+                    }
                     None => n as usize,
                 };
                 let mut here = Vec::new();
@@ -439,7 +498,6 @@ impl Store {
                 if !here.is_empty() {
                     need.push((id, here));
                 }
-                base += k;
             }
         }
         let mut out = Vec::with_capacity(wanted.len());
