@@ -5,7 +5,8 @@
 //! the same through `Store::track` alone; and the start-up's latest-position query. A bench
 //! binary, never a timed test; figures in BENCHMARKS.md.
 //!
-//! `cargo bench --bench history [-- --estimates N --repeat R]`
+//! `cargo bench --bench history [-- --estimates N --repeat R --keep]` (`--keep`: leave the
+//! database in place and print its path, to look at the queries with `sqlite3`)
 
 use posetrack::http::{Server, ServerConfig};
 use posetrack::storage::{BlockWrite, Packed, Store};
@@ -153,5 +154,9 @@ async fn main() {
     }
     store.close().await;
     server.shutdown().await;
-    let _ = std::fs::remove_dir_all(&dir);
+    if std::env::args().any(|a| a == "--keep") {
+        println!("database kept: {}", db.display());
+    } else {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

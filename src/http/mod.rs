@@ -366,7 +366,8 @@ impl Server {
             .map(|(r, v)| Position::from_row(r, *v))
             .collect();
         let metrics = Arc::new(Metrics::new());
-        let (hub, writer) = LiveHub::start(store.clone(), latest, metrics.clone());
+        let writer_store = store.dedicated_writer().await?;
+        let (hub, writer) = LiveHub::start(writer_store, latest, metrics.clone());
         let (jobs_q, rx) = jobs::Jobs::new(metrics.jobs_queued.clone());
         let (stop, stop_rx) = tokio::sync::watch::channel(false);
         let mut app_state = AppState::new(store.clone(), hub, jobs_q, stop_rx.clone(), metrics);

@@ -8,8 +8,8 @@ use super::error::{ApiResult, ErrorBody};
 use crate::service::AppState;
 use crate::service::gateway::{self, Attached, OpenParams, Outcome};
 use crate::service::messages::{
-    GatewayIn, GatewayOut, Incoming, MAX_GATEWAY_MESSAGE_BYTES, SampleItem, close, parse_gateway,
-    to_text,
+    GatewayIn, GatewayOut, Incoming, MAX_GATEWAY_MESSAGE_BYTES, READ_BUFFER_BYTES, SampleItem,
+    close, parse_gateway, to_text,
 };
 use crate::service::metrics::ShedLabels;
 use crate::storage::{Role, TokenInfo};
@@ -42,6 +42,7 @@ pub async fn gateway_ws(
     Ok(ws
         .max_message_size(MAX_GATEWAY_MESSAGE_BYTES)
         .max_frame_size(MAX_GATEWAY_MESSAGE_BYTES)
+        .read_buffer_size(READ_BUFFER_BYTES)
         .on_upgrade(move |socket| connection(state, info, socket)))
 }
 
@@ -213,7 +214,7 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
                 break;
             }
         };
-        let at = state.hub.now_s();
+        let at = state.hub.secs_at(arrived);
         let mut stepped = match stream.step(state, samples, batch, at) {
             Ok(Outcome::Stepped(s)) => s,
             Ok(Outcome::Shed { samples, reason }) => {
@@ -244,12 +245,12 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
         for e in std::mem::take(&mut stepped.errors) {
             ok &= send(socket, to_text(&GatewayOut::Error(e))).await;
         }
-        let n = stepped.positions.len() as u64;
+        // Counted before the reply goes out: a gateway that has its answer finds it in /metrics.
+        state.metrics.samples.inc_by(stepped.positions.len() as u64);
         let durable = stream.durable_seq();
         if let Some(reply) = stepped.publish(state, batch, durable) {
             ok &= send(socket, to_text(&reply)).await;
         }
-        state.metrics.samples.inc_by(n);
         state
             .metrics
             .estimate_latency

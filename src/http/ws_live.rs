@@ -13,8 +13,8 @@ use super::ws_gateway::{close_with, send, stopped, too_big, upgrade_error};
 use crate::service::AppState;
 use crate::service::live::Position;
 use crate::service::messages::{
-    ErrorMsg, MAX_OPERATOR_MESSAGE_BYTES, OperatorOut, check_subscription, close, parse_operator,
-    to_text,
+    ErrorMsg, MAX_OPERATOR_MESSAGE_BYTES, OperatorOut, READ_BUFFER_BYTES, check_subscription,
+    close, parse_operator, to_text,
 };
 use crate::storage::Role;
 use axum::extract::State;
@@ -91,6 +91,7 @@ pub async fn live_ws(
     Ok(ws
         .max_message_size(MAX_OPERATOR_MESSAGE_BYTES)
         .max_frame_size(MAX_OPERATOR_MESSAGE_BYTES)
+        .read_buffer_size(READ_BUFFER_BYTES)
         .on_upgrade(move |socket| connection(state, filter, socket)))
 }
 

@@ -119,7 +119,7 @@ fn tracker_for(
 
 fn opened(core: &StreamCore, resumed: bool) -> GatewayOut {
     GatewayOut::Opened {
-        stream_id: core.id.clone(),
+        stream_id: core.id.to_string(),
         subject_id: core.subject_id,
         model_version: core.model_version,
         resumed,
@@ -199,7 +199,7 @@ pub async fn open(
         .await
         .map_err(internal)?;
     let core = StreamCore {
-        id,
+        id: Arc::from(id),
         num,
         subject_id,
         model_version: version,
@@ -292,7 +292,7 @@ pub async fn resume(
         }
     };
     let core = StreamCore {
-        id: row.id.clone(),
+        id: Arc::from(row.id.as_str()),
         num: row.num,
         subject_id: row.subject_id,
         model_version: row.model_version,
@@ -361,7 +361,7 @@ impl Attached {
             _ => None,
         });
         let late = oldest.is_some_and(|t| core.lateness(arrived, t) > state.shed_after_s);
-        if state.hub.note_message(late) && late {
+        if state.hub.note_message(arrived, late) && late {
             return Ok(Outcome::Shed {
                 samples: samples.len(),
                 reason: ShedReason::Late,
@@ -442,7 +442,7 @@ impl Attached {
 
     /// The stream's id.
     pub fn id(&self) -> String {
-        self.stream.lock().expect("stream lock").id.clone()
+        self.stream.lock().expect("stream lock").id.to_string()
     }
 
     /// Closes the stream for good: everything stored, no resume. Returns the estimate count.

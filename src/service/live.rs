@@ -40,7 +40,9 @@ pub const FLUSH_WAIT: Duration = Duration::from_secs(10);
 #[derive(Clone, Debug, PartialEq, Serialize, ToSchema)]
 pub struct Position {
     pub subject_id: i64,
-    pub stream_id: String,
+    // Shared with the stream (a reference count per estimate, not a copy of the id).
+    #[schema(value_type = String)]
+    pub stream_id: Arc<str>,
     /// Index of the estimate in its stream (0 for the first sample).
     pub seq: i64,
     pub model_version: i64,
@@ -61,7 +63,7 @@ impl Position {
     pub fn from_row(r: &EstimateRow, model_version: i64) -> Position {
         Position {
             subject_id: r.subject_id,
-            stream_id: r.stream_id.clone(),
+            stream_id: Arc::from(r.stream_id.as_str()),
             seq: r.seq,
             model_version,
             t: r.t,
@@ -91,7 +93,7 @@ impl Position {
 /// the connection's generation, so a reconnecting gateway takes a stream over and the stale
 /// connection notices.
 pub struct StreamCore {
-    pub id: String,
+    pub id: Arc<str>,
     /// The stream's integer key in storage.
     pub num: i64,
     pub subject_id: i64,
@@ -210,22 +212,36 @@ impl LiveHub {
     ) -> (Arc<LiveHub>, tokio::task::JoinHandle<()>) {
         let (live, _) = broadcast::channel(LIVE_CAPACITY);
         let (writer, rx) = mpsc::channel(WRITER_QUEUE);
-        // The writer runs on a thread of its own (a blocking-pool thread with its own
-        // single-threaded runtime): as one task among a thousand busy connection tasks it would
-        // get a turn only once per round of the workers' run queues, which under load is longer
-        // than its queue lasts.
+        // The writer runs on a thread of its own ("pt-writer", with its own single-threaded
+        // runtime): as one task among a thousand busy connection tasks it would get a turn only
+        // once per round of the workers' run queues, which under load is longer than its queue
+        // lasts. Not a blocking-pool thread: its lowered priority must not pass to other work.
+        // The returned handle (a blocking task joining it) ends when the writer does.
         let wake = Arc::new(tokio::sync::Notify::new());
         let writer_wake = wake.clone();
-        let handle =
-            tokio::task::spawn_blocking(
-                move || match tokio::runtime::Builder::new_current_thread()
-                    .enable_all()
-                    .build()
-                {
-                    Ok(rt) => rt.block_on(run_writer(store, rx, writer_wake, metrics)),
-                    Err(e) => tracing::error!(error = %e, "the estimate writer could not start"),
-                },
-            );
+        let run = move || match tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        {
+            Ok(rt) => {
+                lower_priority(WRITER_NICE);
+                rt.block_on(run_writer(store, rx, writer_wake, metrics))
+            }
+            Err(e) => tracing::error!(error = %e, "the estimate writer could not start"),
+        };
+        let handle = tokio::task::spawn_blocking(move || {
+            match std::thread::Builder::new()
+                .name("pt-writer".into())
+                .spawn(run)
+            {
+                Ok(t) => {
+                    if t.join().is_err() {
+                        tracing::error!("the estimate writer panicked");
+                    }
+                }
+                Err(e) => tracing::error!(error = %e, "the estimate writer could not start"),
+            }
+        });
         let hub = LiveHub {
             live,
             latest: RwLock::new(latest.into_iter().map(|p| (p.subject_id, p)).collect()),
@@ -253,7 +269,7 @@ impl LiveHub {
 
     /// Registers a stream.
     pub fn insert_stream(&self, core: StreamCore) -> Arc<Mutex<StreamCore>> {
-        let id = core.id.clone();
+        let id = core.id.to_string();
         let arc = Arc::new(Mutex::new(core));
         self.streams
             .lock()
@@ -277,6 +293,11 @@ impl LiveHub {
         self.epoch.elapsed().as_secs_f64()
     }
 
+    /// An instant on the hub's clock, seconds (no clock read).
+    pub fn secs_at(&self, at: std::time::Instant) -> f64 {
+        at.saturating_duration_since(self.epoch).as_secs_f64()
+    }
+
     /// A place in the writer's queue, or `None` when it is full (the message is then shed).
     pub fn reserve(&self) -> Option<WriterPermit<'_>> {
         self.writer.try_reserve().ok().map(WriterPermit)
@@ -284,9 +305,10 @@ impl LiveHub {
 
     /// Counts a gateway message (and whether it was late); returns whether the service is
     /// behind (see [`LoadWindow`]).
-    pub fn note_message(&self, late: bool) -> bool {
+    /// `now` is the message's arrival on the hub's clock, seconds.
+    pub fn note_message(&self, now: f64, late: bool) -> bool {
         let w = &self.load;
-        let now = self.epoch.elapsed().as_millis() as u64;
+        let now = (now * 1e3) as u64;
         let start = w.start_ms.load(Ordering::Relaxed);
         if now >= start + 1000
             && w.start_ms
@@ -325,8 +347,11 @@ impl LiveHub {
             .write()
             .expect("latest lock")
             .insert(last.subject_id, last.clone());
-        for p in positions {
-            let _ = self.live.send(Arc::new(p));
+        // Without an operator listening there is nothing to send (nor to allocate).
+        if self.live.receiver_count() > 0 {
+            for p in positions {
+                let _ = self.live.send(Arc::new(p));
+            }
         }
         permit.0.send(WriterMsg::Unit(unit));
     }
@@ -385,6 +410,45 @@ impl LiveHub {
     pub fn subscribe(&self) -> broadcast::Receiver<Arc<Position>> {
         self.live.subscribe()
     }
+}
+
+/// Nice value of the writer's two threads (its own and its SQLite connection's). Storing is
+/// background work with 250 ms of slack and a 65,536-message queue; the connection threads
+/// answer gateways within milliseconds. When the cores are saturated the scheduler then runs the
+/// connections first: at nice 5 a thread weighs 335 against 1024 (the kernel's table), enough
+/// for the writer's ~20 % of a core beside two busy connection threads and a load generator,
+/// while its bursts (a transaction every 250 ms, a WAL checkpoint every few MB) no longer delay
+/// answers. Linux only; elsewhere the priorities stay as they are.
+pub const WRITER_NICE: i32 = 5;
+
+/// Lowers the calling thread, and the live writer's SQLite thread
+/// ([`crate::storage::WRITER_THREAD`]), to `nice` (a thread may always lower its own
+/// priority). Failures are logged, never fatal.
+fn lower_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: gettid has no arguments and cannot fail.
+        let mut tids = vec![unsafe { libc::gettid() } as u32];
+        if let Ok(dir) = std::fs::read_dir("/proc/self/task") {
+            for e in dir.flatten() {
+                let comm = std::fs::read_to_string(e.path().join("comm")).unwrap_or_default();
+                if comm.trim_end() == crate::storage::WRITER_THREAD
+                    && let Some(t) = e.file_name().to_str().and_then(|s| s.parse().ok())
+                {
+                    tids.push(t);
+                }
+            }
+        }
+        for tid in tids {
+            // SAFETY: setpriority only reads its integer arguments.
+            let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, nice) };
+            if r != 0 {
+                tracing::warn!(tid, nice, error = %std::io::Error::last_os_error(), "could not lower the writer's priority");
+            }
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = nice;
 }
 
 /// Estimates received but not yet stored, per stream.
@@ -469,6 +533,7 @@ async fn run_writer(
             let _ = w.send(());
         }
     }
+    store.close().await;
     tracing::debug!("estimate writer stopped");
 }
 

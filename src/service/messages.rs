@@ -13,6 +13,14 @@ use serde::{Deserialize, Deserializer, Serialize};
 /// gateway's backlog after a network cut) while a single message stays far below what the
 /// service can hold for a thousand gateways at once.
 pub const MAX_GATEWAY_MESSAGE_BYTES: usize = 4 << 20;
+
+/// Read buffer of a service WebSocket, bytes (tungstenite's default is 128 KiB). tungstenite 0.29
+/// zero-fills the buffer's free capacity before every socket read (`FrameCodec::read_in`), so
+/// with the default that memset was 7.9 % of the server's CPU at 1000 gateways x 100 Hz single
+/// samples (perf, cpu-clock samples), and every connection held 128 KiB. 16 KiB holds a
+/// 10-sample batch in one read; a larger message still arrives whole (the buffer grows to the
+/// frame, up to [`MAX_GATEWAY_MESSAGE_BYTES`]), in more reads.
+pub const READ_BUFFER_BYTES: usize = 16 << 10;
 /// Largest operator message (a `subscribe`), bytes: [`MAX_SUBSCRIPTION`] ids of up to 20 digits
 /// and a separator each is under 220 KB.
 pub const MAX_OPERATOR_MESSAGE_BYTES: usize = 256 << 10;

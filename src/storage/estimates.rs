@@ -693,7 +693,12 @@ impl BlockCutter {
                     stream: self.stream,
                     subject_id: self.subject_id,
                     first_seq: seq,
-                    estimates: vec![p],
+                    estimates: {
+                        // A 100 Hz stream's 250 ms (the live writer's flush) without regrowing.
+                        let mut v = Vec::with_capacity(32);
+                        v.push(p);
+                        v
+                    },
                 })
             }
         }

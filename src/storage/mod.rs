@@ -256,6 +256,10 @@ pub struct IdemRecord {
     pub response: Option<(u16, String)>,
 }
 
+/// Thread name of the live writer's SQLite connection ([`Store::dedicated_writer`]; at most
+/// 15 bytes, Linux's limit).
+pub const WRITER_THREAD: &str = "pt-sqlite-write";
+
 /// The database.
 #[derive(Clone, Debug)]
 pub struct Store {
@@ -285,6 +289,24 @@ impl Store {
         let store = Store { pool };
         store.convert_legacy_estimates().await?;
         Ok(store)
+    }
+
+    /// A store on one connection of its own, for the live writer: it never waits for a pooled
+    /// connection behind API reads, and SQLite's work for it runs on one long-lived thread named
+    /// [`WRITER_THREAD`] (the connection is never closed for idleness or age), which the writer
+    /// can find and lower in priority.
+    pub async fn dedicated_writer(&self) -> Result<Store> {
+        let opts = (*self.pool.connect_options())
+            .clone()
+            .thread_name(|_| WRITER_THREAD.to_string());
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .min_connections(1)
+            .idle_timeout(None)
+            .max_lifetime(None)
+            .connect_with(opts)
+            .await?;
+        Ok(Store { pool })
     }
 
     /// A write transaction. `BEGIN IMMEDIATE` takes the write lock up front (waiting up to the busy
