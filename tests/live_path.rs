@@ -325,3 +325,44 @@ async fn a_service_that_is_behind_sheds_late_samples_and_says_so() {
     );
     s.stop().await;
 }
+
+/// A stream's estimates are gathered into units of up to 32 before they go to the writer; a
+/// gathering that stays short (a gateway that pauses) still goes to the writer within 50 ms,
+/// by the connection's timer: after three samples and a pause, the next answer says all three
+/// are durable. Without the timer they would wait for the next message and that answer would
+/// still say -1 (the writer stores every 250 ms).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_short_gathering_becomes_durable_without_another_message() {
+    let s = TestServer::start("gather").await;
+    let (_, subj) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
+        .await;
+    let sid = subj["id"].as_i64().unwrap();
+    let files = vec![data_file("cmu/subject16_snu_retargeted_30fps/16_12.bvh")];
+    let ids = upload_bvh(&s, &s.admin, sid, &files).await;
+    let job = train(&s, &s.admin, sid, &json!({"session_ids": ids})).await;
+    assert_eq!(job["status"], json!("done"), "{job}");
+    let mut gw = s.ws("/api/v1/ws/gateway", &s.admin).await;
+    send(&mut gw, &json!({"type": "open", "subject_id": sid})).await;
+    let opened = recv(&mut gw).await;
+    let devices = opened["devices"].as_array().unwrap().len();
+    let orientations: Vec<Value> = (0..devices)
+        .map(|_| json!({"quat": [1.0, 0.0, 0.0, 0.0]}))
+        .collect();
+    let sample =
+        |i: usize| json!({"type": "sample", "t": i as f64 * 0.01, "orientations": orientations});
+    for i in 0..3 {
+        send(&mut gw, &sample(i)).await;
+        let r = recv(&mut gw).await;
+        assert_eq!(r["seq"], json!(i), "{r}");
+    }
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    send(&mut gw, &sample(3)).await;
+    let r = recv(&mut gw).await;
+    assert_eq!(r["seq"], json!(3), "{r}");
+    assert_eq!(
+        r["durable_seq"],
+        json!(2),
+        "the paused gathering was stored: {r}"
+    );
+}
