@@ -156,24 +156,12 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
     // One future for the whole connection (not one per message).
     let stop = stopped(&mut shutdown);
     tokio::pin!(stop);
-    // When the stream's gathered estimates go to the writer if no message comes first: one
-    // timer per connection, moved only when a new gathering starts.
-    let hand_over = tokio::time::sleep(std::time::Duration::ZERO);
-    tokio::pin!(hand_over);
-    let mut armed: Option<Instant> = None;
     loop {
         let msg = tokio::select! {
             _ = &mut stop => {
                 state.hub.flush().await;
                 close_with(socket, close::GOING_AWAY, "the service is shutting down; resume later").await;
                 return;
-            }
-            _ = &mut hand_over, if armed.is_some() => {
-                armed = stream.hand_over_due(Instant::now());
-                if let Some(due) = armed {
-                    hand_over.as_mut().reset(due.into());
-                }
-                continue;
             }
             m = socket.recv() => m,
         };
@@ -226,16 +214,9 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
                 break;
             }
         };
-        let mut stepped = match stream.step(state, samples, batch, arrived) {
-            Ok(Outcome::Stepped(s)) => {
-                if s.hand_over_by != armed {
-                    armed = s.hand_over_by;
-                    if let Some(due) = armed {
-                        hand_over.as_mut().reset(due.into());
-                    }
-                }
-                s
-            }
+        let at = state.hub.secs_at(arrived);
+        let mut stepped = match stream.step(state, samples, batch, at) {
+            Ok(Outcome::Stepped(s)) => s,
             Ok(Outcome::Shed { samples, reason }) => {
                 state
                     .metrics
@@ -278,8 +259,6 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
             break;
         }
     }
-    // What was answered goes to the writer (it becomes durable, or a resume replays it).
-    stream.hand_over();
     tracing::info!(stream = %stream.id(), "gateway disconnected; the stream can be resumed");
 }
 

@@ -10,7 +10,7 @@
 //! different estimates.
 
 use super::AppState;
-use super::live::{Position, StreamCore};
+use super::live::{Position, StreamCore, Unit, WriterPermit};
 use super::messages::{
     ErrorMsg, EstimateMsg, GatewayOut, SampleItem, SampleMsg, ShedReason, close,
 };
@@ -210,7 +210,6 @@ pub async fn open(
         owner: generation,
         durable: Arc::new(AtomicI64::new(-1)),
         clock: None,
-        gathered: None,
     };
     let msg = opened(&core, false);
     Ok(Attached {
@@ -307,7 +306,6 @@ pub async fn resume(
         owner: generation,
         durable: Arc::new(AtomicI64::new(durable_seq)),
         clock: None,
-        gathered: None,
     };
     let msg = opened(&core, true);
     Ok(Attached {
@@ -321,8 +319,8 @@ pub async fn resume(
 pub const REFUSE_OPENS_AFTER_SHED: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// The outcome of one gateway message's samples.
-pub enum Outcome {
-    Stepped(Stepped),
+pub enum Outcome<'a> {
+    Stepped(Stepped<'a>),
     /// Refused whole: none of its samples got a seq.
     Shed {
         samples: usize,
@@ -330,14 +328,11 @@ pub enum Outcome {
     },
 }
 
-/// Stepped samples, to publish. Their estimates are already on their way to the writer
-/// ([`StreamCore::gather`]).
-pub struct Stepped {
+/// Stepped samples, to publish.
+pub struct Stepped<'a> {
     pub positions: Vec<Position>,
     pub errors: Vec<ErrorMsg>,
-    /// When the stream's gathered estimates must go to the writer at the latest (`None`: nothing
-    /// is gathered); the connection hands them over then if no message came first.
-    pub hand_over_by: Option<std::time::Instant>,
+    unit: Option<(WriterPermit<'a>, Unit)>,
 }
 
 impl Attached {
@@ -348,14 +343,13 @@ impl Attached {
     /// queue is full. `arrived` is
     /// the hub clock when the message was read. A newer connection owning the stream is a
     /// conflict.
-    pub fn step(
+    pub fn step<'a>(
         &self,
-        state: &AppState,
+        state: &'a AppState,
         samples: Vec<SampleItem>,
         batch: bool,
-        arrived: std::time::Instant,
-    ) -> Result<Outcome, StreamError> {
-        let at = state.hub.secs_at(arrived);
+        arrived: f64,
+    ) -> Result<Outcome<'a>, StreamError> {
         let mut core = self.stream.lock().expect("stream lock");
         if core.owner != self.generation {
             return Err(StreamError::Conflict(
@@ -366,18 +360,16 @@ impl Attached {
             SampleItem::Ok(s) if s.t.is_finite() => Some(s.t),
             _ => None,
         });
-        let late = oldest.is_some_and(|t| core.lateness(at, t) > state.shed_after_s);
-        if state.hub.note_message(at, late) && late {
+        let late = oldest.is_some_and(|t| core.lateness(arrived, t) > state.shed_after_s);
+        if state.hub.note_message(arrived, late) && late {
             return Ok(Outcome::Shed {
                 samples: samples.len(),
                 reason: ShedReason::Late,
             });
         }
-        // A place in the writer's queue, unless there is nothing to step (all samples bad) or the
-        // stream holds one already for what it has gathered.
+        // A place in the writer's queue, unless there is nothing to step (all samples bad).
         let permit = match oldest {
             None => None,
-            Some(_) if core.gathered.is_some() => None,
             Some(_) => match state.hub.reserve() {
                 Some(p) => Some(p),
                 None => {
@@ -418,44 +410,25 @@ impl Attached {
                 }),
             }
         }
-        if let Some(first) = positions.first() {
-            core.gather(
+        let unit = match (permit, positions.first()) {
+            (Some(permit), Some(first)) => Some((
                 permit,
-                first.seq,
-                positions.iter().map(Position::packed),
-                arrived,
-            );
-        }
-        let hand_over_by = core
-            .gathered
-            .as_ref()
-            .map(|g| g.since + super::live::GATHER_AGE);
+                Unit {
+                    stream: core.num,
+                    subject_id: core.subject_id,
+                    first_seq: first.seq,
+                    estimates: positions.iter().map(Position::packed).collect(),
+                    state: core.tracker.state(),
+                    durable: core.durable.clone(),
+                },
+            )),
+            _ => None,
+        };
         Ok(Outcome::Stepped(Stepped {
             positions,
             errors,
-            hand_over_by,
+            unit,
         }))
-    }
-
-    /// Hands the stream's gathered estimates to the writer if they are due by `now` (a
-    /// connection's timer); returns when the next hand-over is due, if anything is gathered.
-    pub fn hand_over_due(&self, now: std::time::Instant) -> Option<std::time::Instant> {
-        let mut core = self.stream.lock().expect("stream lock");
-        let due = core
-            .gathered
-            .as_ref()
-            .map(|g| g.since + super::live::GATHER_AGE)?;
-        if due <= now {
-            core.hand_over();
-            None
-        } else {
-            Some(due)
-        }
-    }
-
-    /// Hands the stream's gathered estimates to the writer now (the connection is ending).
-    pub fn hand_over(&self) {
-        self.stream.lock().expect("stream lock").hand_over();
     }
 
     /// The newest durable seq of the stream.
@@ -482,12 +455,14 @@ impl Attached {
     }
 }
 
-impl Stepped {
-    /// Publishes the positions (latest map, operators) and returns the gateway's reply:
+impl Stepped<'_> {
+    /// Publishes the positions (latest map, operators, writer) and returns the gateway's reply:
     /// `estimate` for a single sample, `estimates` for a batch, nothing for a single bad sample.
     pub fn publish(self, state: &AppState, batch: bool, durable_seq: i64) -> Option<GatewayOut> {
         let msgs: Vec<EstimateMsg> = self.positions.iter().map(EstimateMsg::from).collect();
-        state.hub.publish(self.positions);
+        if let Some((permit, unit)) = self.unit {
+            state.hub.publish(permit, self.positions, unit);
+        }
         if batch {
             Some(GatewayOut::Estimates {
                 estimates: msgs,

@@ -111,29 +111,7 @@ pub struct StreamCore {
     /// clock), allowed to creep up by [`CLOCK_DRIFT`] so a gateway clock running slow is not
     /// taken for lateness. `None` before the first sample of this attachment.
     pub clock: Option<(f64, f64)>,
-    /// Estimates stepped but not yet handed to the writer, with their reserved place in its
-    /// queue (see [`GATHER_MAX`]). Handed over under this stream's lock, so the writer gets a
-    /// stream's estimates in seq order whichever connection stepped them.
-    pub gathered: Option<Gathered>,
 }
-
-/// A stream's estimates gathered for one writer unit.
-pub struct Gathered {
-    permit: mpsc::OwnedPermit<WriterMsg>,
-    first_seq: i64,
-    estimates: Vec<Packed>,
-    /// When the first of them was stepped.
-    pub since: std::time::Instant,
-}
-
-/// Estimates a stream gathers before they go to the writer as one unit: one queue slot, one
-/// tracker state and one message for the writer per ~32 estimates instead of per gateway
-/// message (with single samples at 100 Hz that was ~20 % of the server's CPU, writer and
-/// SQLite together, per `/proc/PID/task` ticks).
-pub const GATHER_MAX: usize = 32;
-/// How long a stream holds gathered estimates at most before they go to the writer: adds at
-/// most this to the `durable_seq` lag ([`FLUSH_EVERY`]).
-pub const GATHER_AGE: Duration = Duration::from_millis(50);
 
 /// Gateway clock drift the lateness reference follows: 1,000 ppm, ten times a typical crystal's
 /// tolerance, so a real backlog (seconds within seconds) is never mistaken for drift.
@@ -171,52 +149,6 @@ impl StreamCore {
         self.last = Some(p.clone());
         p
     }
-
-    /// Adds stepped estimates (consecutive, after everything gathered so far) to what goes to
-    /// the writer; `permit` is the queue place reserved for them when nothing was gathered.
-    /// Hands the unit over once it holds [`GATHER_MAX`] estimates or is [`GATHER_AGE`] old.
-    pub fn gather(
-        &mut self,
-        permit: Option<mpsc::OwnedPermit<WriterMsg>>,
-        first_seq: i64,
-        estimates: impl Iterator<Item = Packed>,
-        now: std::time::Instant,
-    ) {
-        let g = match (&mut self.gathered, permit) {
-            (Some(g), _) => g,
-            (None, Some(permit)) => self.gathered.insert(Gathered {
-                permit,
-                first_seq,
-                estimates: Vec::with_capacity(GATHER_MAX),
-                since: now,
-            }),
-            (None, None) => return,
-        };
-        g.estimates.extend(estimates);
-        if g.estimates.len() >= GATHER_MAX || now.duration_since(g.since) >= GATHER_AGE {
-            self.hand_over();
-        }
-    }
-
-    /// Hands what is gathered to the writer (with the tracker's state after it: nothing is
-    /// stepped between gathering and this, under the stream's lock).
-    pub fn hand_over(&mut self) {
-        let Some(g) = self.gathered.take() else {
-            return;
-        };
-        if g.estimates.is_empty() {
-            return;
-        }
-        let unit = Unit {
-            stream: self.num,
-            subject_id: self.subject_id,
-            first_seq: g.first_seq,
-            estimates: g.estimates,
-            state: self.tracker.state(),
-            durable: self.durable.clone(),
-        };
-        g.permit.send(WriterMsg::Unit(unit));
-    }
 }
 
 /// One gateway message's estimates for the writer, with the tracker's state after the last.
@@ -235,10 +167,9 @@ pub enum WriterMsg {
     Flush(oneshot::Sender<()>),
 }
 
-/// A reserved place in the writer's queue ([`LiveHub::reserve`]): taken before a message is
-/// stepped when its stream has nothing gathered, so a message is either refused whole (shed)
-/// or stepped, answered and stored.
-pub type WriterPermit = mpsc::OwnedPermit<WriterMsg>;
+/// A reserved place in the writer's queue: taken before a message is stepped, so a message is
+/// either refused whole (shed) or stepped, answered and stored.
+pub struct WriterPermit<'a>(mpsc::Permit<'a, WriterMsg>);
 
 /// The live hub.
 pub struct LiveHub {
@@ -368,8 +299,8 @@ impl LiveHub {
     }
 
     /// A place in the writer's queue, or `None` when it is full (the message is then shed).
-    pub fn reserve(&self) -> Option<WriterPermit> {
-        self.writer.clone().try_reserve_owned().ok()
+    pub fn reserve(&self) -> Option<WriterPermit<'_>> {
+        self.writer.try_reserve().ok().map(WriterPermit)
     }
 
     /// Counts a gateway message (and whether it was late); returns whether the service is
@@ -408,9 +339,9 @@ impl LiveHub {
         last > 0 && (self.epoch.elapsed().as_millis() as u64) < last + window.as_millis() as u64
     }
 
-    /// Publishes one gateway message's positions: latest map and operators (the writer's share
-    /// went with [`StreamCore::gather`]). Never waits.
-    pub fn publish(&self, positions: Vec<Position>) {
+    /// Publishes one gateway message's positions: latest map, operators, and the writer (into
+    /// the place reserved for it). Never waits.
+    pub fn publish(&self, permit: WriterPermit<'_>, positions: Vec<Position>, unit: Unit) {
         let Some(last) = positions.last() else { return };
         self.latest
             .write()
@@ -422,21 +353,12 @@ impl LiveHub {
                 let _ = self.live.send(Arc::new(p));
             }
         }
+        permit.0.send(WriterMsg::Unit(unit));
     }
 
     /// Waits until every estimate published before this call is stored.
     /// Gives up after [`FLUSH_WAIT`] (the database failing), logging it.
     pub async fn flush(&self) {
-        let streams: Vec<Arc<Mutex<StreamCore>>> = self
-            .streams
-            .lock()
-            .expect("streams lock")
-            .values()
-            .cloned()
-            .collect();
-        for s in streams {
-            s.lock().expect("stream lock").hand_over();
-        }
         let (tx, rx) = oneshot::channel();
         let wait = async {
             if self.writer.send(WriterMsg::Flush(tx)).await.is_ok() {
