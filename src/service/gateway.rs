@@ -10,7 +10,7 @@
 //! different estimates.
 
 use super::AppState;
-use super::live::{Position, StreamCore, Unit, WriterPermit};
+use super::live::{Position, StreamCore, Unit};
 use super::messages::{
     ErrorMsg, EstimateMsg, GatewayOut, SampleItem, SampleMsg, ShedReason, close,
 };
@@ -319,8 +319,8 @@ pub async fn resume(
 pub const REFUSE_OPENS_AFTER_SHED: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// The outcome of one gateway message's samples.
-pub enum Outcome<'a> {
-    Stepped(Stepped<'a>),
+pub enum Outcome {
+    Stepped(Stepped),
     /// Refused whole: none of its samples got a seq.
     Shed {
         samples: usize,
@@ -328,11 +328,10 @@ pub enum Outcome<'a> {
     },
 }
 
-/// Stepped samples, to publish.
-pub struct Stepped<'a> {
+/// Stepped samples, to publish (their estimates are already queued for the writer).
+pub struct Stepped {
     pub positions: Vec<Position>,
     pub errors: Vec<ErrorMsg>,
-    unit: Option<(WriterPermit<'a>, Unit)>,
 }
 
 impl Attached {
@@ -343,13 +342,13 @@ impl Attached {
     /// queue is full. `arrived` is
     /// the hub clock when the message was read. A newer connection owning the stream is a
     /// conflict.
-    pub fn step<'a>(
+    pub fn step(
         &self,
-        state: &'a AppState,
+        state: &AppState,
         samples: Vec<SampleItem>,
         batch: bool,
         arrived: f64,
-    ) -> Result<Outcome<'a>, StreamError> {
+    ) -> Result<Outcome, StreamError> {
         let mut core = self.stream.lock().expect("stream lock");
         if core.owner != self.generation {
             return Err(StreamError::Conflict(
@@ -410,25 +409,18 @@ impl Attached {
                 }),
             }
         }
-        let unit = match (permit, positions.first()) {
-            (Some(permit), Some(first)) => Some((
-                permit,
-                Unit {
-                    stream: core.num,
-                    subject_id: core.subject_id,
-                    first_seq: first.seq,
-                    estimates: positions.iter().map(Position::packed).collect(),
-                    state: core.tracker.state(),
-                    durable: core.durable.clone(),
-                },
-            )),
-            _ => None,
-        };
-        Ok(Outcome::Stepped(Stepped {
-            positions,
-            errors,
-            unit,
-        }))
+        // Queued under the stream's lock: the writer gets each stream's units in seq order.
+        if let (Some(permit), Some(first)) = (permit, positions.first()) {
+            permit.send(Unit {
+                stream: core.num,
+                subject_id: core.subject_id,
+                first_seq: first.seq,
+                estimates: positions.iter().map(Position::packed).collect(),
+                state: core.tracker.state(),
+                durable: core.durable.clone(),
+            });
+        }
+        Ok(Outcome::Stepped(Stepped { positions, errors }))
     }
 
     /// The newest durable seq of the stream.
@@ -455,14 +447,12 @@ impl Attached {
     }
 }
 
-impl Stepped<'_> {
-    /// Publishes the positions (latest map, operators, writer) and returns the gateway's reply:
+impl Stepped {
+    /// Publishes the positions (latest map, operators) and returns the gateway's reply:
     /// `estimate` for a single sample, `estimates` for a batch, nothing for a single bad sample.
     pub fn publish(self, state: &AppState, batch: bool, durable_seq: i64) -> Option<GatewayOut> {
         let msgs: Vec<EstimateMsg> = self.positions.iter().map(EstimateMsg::from).collect();
-        if let Some((permit, unit)) = self.unit {
-            state.hub.publish(permit, self.positions, unit);
-        }
+        state.hub.publish(self.positions);
         if batch {
             Some(GatewayOut::Estimates {
                 estimates: msgs,

@@ -171,6 +171,15 @@ pub enum WriterMsg {
 /// either refused whole (shed) or stepped, answered and stored.
 pub struct WriterPermit<'a>(mpsc::Permit<'a, WriterMsg>);
 
+impl WriterPermit<'_> {
+    /// Queues a unit for the writer in the reserved place (never waits). Called under the
+    /// stream's lock, so a stream's units reach the writer in seq order even when a resumed
+    /// connection takes the stream over from a stale one.
+    pub fn send(self, unit: Unit) {
+        self.0.send(WriterMsg::Unit(unit));
+    }
+}
+
 /// The live hub.
 pub struct LiveHub {
     live: broadcast::Sender<Arc<Position>>,
@@ -339,9 +348,9 @@ impl LiveHub {
         last > 0 && (self.epoch.elapsed().as_millis() as u64) < last + window.as_millis() as u64
     }
 
-    /// Publishes one gateway message's positions: latest map, operators, and the writer (into
-    /// the place reserved for it). Never waits.
-    pub fn publish(&self, permit: WriterPermit<'_>, positions: Vec<Position>, unit: Unit) {
+    /// Publishes one gateway message's positions: latest map and operators (the writer got them
+    /// with [`WriterPermit::send`]). Never waits.
+    pub fn publish(&self, positions: Vec<Position>) {
         let Some(last) = positions.last() else { return };
         self.latest
             .write()
@@ -353,7 +362,6 @@ impl LiveHub {
                 let _ = self.live.send(Arc::new(p));
             }
         }
-        permit.0.send(WriterMsg::Unit(unit));
     }
 
     /// Waits until every estimate published before this call is stored.
