@@ -28,6 +28,20 @@ fn stats(mut v: Vec<f64>) -> (f64, f64) {
     (v[v.len() / 2], v[v.len() - 1])
 }
 
+/// Runs `query` (which checks its own answer) `repeat` times; median and maximum milliseconds.
+async fn timed<F: std::future::Future<Output = ()>>(
+    repeat: usize,
+    mut query: impl FnMut() -> F,
+) -> (f64, f64) {
+    let mut times = Vec::new();
+    for _ in 0..repeat {
+        let t = Instant::now();
+        query().await;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    stats(times)
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() {
     let n = arg("--estimates", 1_000_000);
@@ -126,25 +140,19 @@ async fn main() {
             "| HTTP track, {label} | {total} | {med:.1} | {max:.1} |"
         ));
     }
-    let mut times = Vec::new();
-    for _ in 0..repeat {
-        let t = Instant::now();
+    let (med, max) = timed(repeat, || async {
         let (total, rows) = store.track(sid, None, None, None, 1000).await.unwrap();
-        times.push(t.elapsed().as_secs_f64() * 1e3);
         assert_eq!((total, rows.len()), (n, 1000));
-    }
-    let (med, max) = stats(times);
+    })
+    .await;
     report.push(format!(
         "| Store::track, whole history | {n} | {med:.1} | {max:.1} |"
     ));
-    let mut times = Vec::new();
-    for _ in 0..repeat {
-        let t = Instant::now();
+    let (med, max) = timed(repeat, || async {
         let latest = store.latest_estimates().await.unwrap();
-        times.push(t.elapsed().as_secs_f64() * 1e3);
         assert_eq!(latest.len(), 0, "no checkpoint written: no latest yet");
-    }
-    let (med, max) = stats(times);
+    })
+    .await;
     report.push(format!(
         "| start-up latest positions | - | {med:.2} | {max:.2} |"
     ));

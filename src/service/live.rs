@@ -297,11 +297,6 @@ impl LiveHub {
         self.streams.lock().expect("streams lock").remove(id);
     }
 
-    /// Seconds on the hub's clock.
-    pub fn now_s(&self) -> f64 {
-        self.epoch.elapsed().as_secs_f64()
-    }
-
     /// An instant on the hub's clock, seconds (no clock read).
     pub fn secs_at(&self, at: std::time::Instant) -> f64 {
         at.saturating_duration_since(self.epoch).as_secs_f64()
