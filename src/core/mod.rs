@@ -7,6 +7,7 @@
 
 pub mod ahrs;
 pub mod baseline;
+pub mod calibration;
 pub mod eval;
 pub mod features;
 pub mod kmeans;
