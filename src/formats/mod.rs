@@ -8,6 +8,7 @@ pub mod assemble;
 pub mod bvh;
 pub mod c3d;
 pub mod csv;
+pub mod import;
 pub mod json;
 pub mod recording;
 pub mod trc;
