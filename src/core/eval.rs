@@ -70,7 +70,7 @@ pub fn evaluate_session(
     if !session.has_ground_truth() {
         return Err(EvalError::NoGroundTruth);
     }
-    model.features.check_session(session)?;
+    let session = &*model.features.select(session)?;
     let times: Vec<f64> = session.frames.iter().map(|f| f.t).collect();
     let truth: Vec<[f64; 3]> = session
         .frames

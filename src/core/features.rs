@@ -97,6 +97,19 @@ pub enum FeatureError {
     MissingSegmentLengths,
     #[error("devices differ from the model's: {0}")]
     DeviceMismatch(String),
+    #[error(
+        "the model needs device{} {} that the session lacks (the session has {}; the model was \
+         trained on {})",
+        if .missing.len() == 1 { "" } else { "s" },
+        .missing.join(", "),
+        .has.join(", "),
+        .model.join(", ")
+    )]
+    MissingDevices {
+        missing: Vec<String>,
+        has: Vec<String>,
+        model: Vec<String>,
+    },
 }
 
 /// The feature computation fixed at training time.
@@ -169,6 +182,53 @@ impl FeatureSpec {
             )));
         }
         Ok(())
+    }
+
+    /// `session` with the model's devices only, in the model's order, matched by name: a
+    /// session may carry more devices than the model (a model trained for a subset) and in any
+    /// order. Borrowed when it already matches. Missing devices are listed in the error; a
+    /// device on another segment than the model's is a mismatch.
+    pub fn select<'a>(
+        &self,
+        session: &'a CaptureSession,
+    ) -> Result<std::borrow::Cow<'a, CaptureSession>, FeatureError> {
+        use std::borrow::Cow;
+        let names = |ds: &[Device]| ds.iter().map(|d| d.name.clone()).collect::<Vec<_>>();
+        let mut idx = Vec::with_capacity(self.devices.len());
+        let mut missing = Vec::new();
+        for d in &self.devices {
+            match session.devices.iter().position(|s| s.name == d.name) {
+                Some(i) if session.devices[i].segment != d.segment => {
+                    return Err(FeatureError::DeviceMismatch(format!(
+                        "device {:?} is on {:?} in the model and on {:?} in the session",
+                        d.name, d.segment, session.devices[i].segment
+                    )));
+                }
+                Some(i) => idx.push(i),
+                None => missing.push(d.name.clone()),
+            }
+        }
+        if !missing.is_empty() {
+            return Err(FeatureError::MissingDevices {
+                missing,
+                has: names(&session.devices),
+                model: names(&self.devices),
+            });
+        }
+        let heading = &self.devices[self.heading_device].name;
+        if idx.iter().enumerate().all(|(k, &i)| k == i)
+            && idx.len() == session.devices.len()
+            && session.heading_device == *heading
+        {
+            return Ok(Cow::Borrowed(session));
+        }
+        let mut out = session.clone();
+        out.devices = idx.iter().map(|&i| session.devices[i].clone()).collect();
+        out.heading_device = heading.clone();
+        for f in &mut out.frames {
+            f.orientations = idx.iter().map(|&i| f.orientations[i]).collect();
+        }
+        Ok(Cow::Owned(out))
     }
 
     /// Length D of the posture vector.
