@@ -2,10 +2,12 @@
 //! thin shell over [`crate::protocols`], [`crate::core`] and [`crate::http`]; nothing numeric happens
 //! here.
 
+mod calibrate;
 mod demo;
 mod eval;
 mod import;
 mod serve;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -25,6 +27,10 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Turn a mocap file into a capture session with virtual sensors (or convert a session file).
     Import(import::ImportArgs),
+    /// Compute the sensor-to-segment calibration of a recording (standing interval and walk).
+    Calibrate(calibrate::CalibrateArgs),
+    /// Train a model on calibration sessions (or the S16 trials) and write it as JSON.
+    Train(train::TrainArgs),
     /// Run the HTTP and WebSocket service on a SQLite database.
     Serve(serve::ServeArgs),
     /// Manage access tokens.
@@ -43,6 +49,8 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Eval(a) => eval::run(a),
         Command::Import(a) => import::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
+        Command::Train(a) => train::run(a),
         Command::Serve(a) => serve::serve(a),
         Command::Token(c) => serve::token(c),
         Command::Openapi => serve::openapi(),

@@ -234,6 +234,15 @@ fn read_inputs(
     Ok((units, optical, inputs))
 }
 
+/// The inertial units of `paths` as read (the optical files among them ignored): for callers
+/// that change them before [`import_units`].
+pub fn read_units(
+    paths: &[PathBuf],
+    opts: &ImportOptions,
+) -> Result<Vec<ImuRecording>, ImportError> {
+    Ok(read_inputs(paths, opts)?.0)
+}
+
 /// Imports `paths` as one capture session (see the module comment).
 pub fn import(paths: &[PathBuf], opts: &ImportOptions) -> Result<Imported, ImportError> {
     import_units(Vec::new(), paths, opts)
