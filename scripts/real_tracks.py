@@ -7,7 +7,10 @@ For each recording NAME in WORK: NAME.json (the imported session, raw orientatio
 - standing: frames where every device turns slower than 0.5 rad/s (mean over +-0.1 s, the
   calibration's own rule), in runs of at least 1 s; drift while standing = horizontal path length
   inside those runs (a perfect tracker gives 0), and per second of standing;
-- walking: the other frames; speed while walking = horizontal path length in them over their time.
+- walking: the other frames; speed while walking = horizontal path length in them over their time;
+- end to start: horizontal distance from the last position to the first (the Gait-Tracking walks
+  are closed loops: x-io's own algorithm ends 82 mm from the start on short_walk, 421 mm on
+  long_walk).
 """
 import csv, json, math, sys
 from pathlib import Path
@@ -83,8 +86,8 @@ def main():
         "The grey dashed line in each plot is the same recording tracked without calibration (the",
         "sensors' own orientations fed to the model): the last column gives its path length.",
         "",
-        "| recording | devices | calibration | duration (s) | path length (m) | walking (s) | speed walking (m/s) | standing (s) | drift standing (m) | drift (m/s) | uncalibrated path (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| recording | devices | calibration | duration (s) | path length (m) | walking (s) | speed walking (m/s) | standing (s) | drift standing (m) | drift (m/s) | end to start (m) | uncalibrated path (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     notes = []
     for name in names:
@@ -112,7 +115,7 @@ def main():
         lines.append(
             f"| {name} | {len(s['devices'])} | {cal_state} | {dur:.1f} | {path:.2f} | {t_walk:.1f} | "
             f"{v_walk:.2f} | {t_still:.1f} | {drift:.3f} | {drift / t_still if t_still else float('nan'):.4f} | "
-            f"{raw_path:.2f} |"
+            f"{math.hypot(x[-1] - x[0], y[-1] - y[0]):.2f} | {raw_path:.2f} |"
         )
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.6))
         a1.plot(-ry, rx, "--", lw=0.9, color="#999999", label="uncalibrated")

@@ -28,6 +28,9 @@ pub struct TrainArgs {
     /// Xsens DOT layout.
     #[arg(long, value_delimiter = ',')]
     devices: Option<Vec<String>>,
+    /// The device giving the heading (one of --devices).
+    #[arg(long, default_value = "pelvis")]
+    heading_device: String,
     /// Posture encoding.
     #[arg(long, default_value = "euler")]
     features: FeatureEncoding,
@@ -48,6 +51,7 @@ pub struct TrainArgs {
 /// Runs `posetrack train`.
 pub fn run(a: TrainArgs) -> Result<(), Box<dyn std::error::Error>> {
     let mut opts = LoadOptions::with_noise(a.noise, a.seed);
+    opts.sensors.heading_device = a.heading_device.clone();
     if let Some(d) = &a.devices {
         opts.sensors.devices = d.clone();
         if !d.contains(&opts.sensors.heading_device) {
