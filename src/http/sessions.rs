@@ -8,10 +8,12 @@ use super::extract::{ApiPath, ApiQuery};
 use super::idem;
 use crate::core::sensors::{NoisePreset, OrientationForm};
 use crate::formats::csv::session_to_csv;
+use crate::formats::import::Vertical;
 use crate::formats::json::session_from_json;
 use crate::service::error::{ServiceError, ServiceResult};
 use crate::service::idempotency::Answer;
 use crate::service::ingest::{self, Upload};
+use crate::service::recording::RecordingOptions;
 use crate::service::{AppState, limits};
 use crate::storage::{NewSession, Role};
 use axum::Json;
@@ -58,6 +60,27 @@ pub struct UploadForm {
     scale: Option<f64>,
     /// Session name, for a single file (default: the file name without extension).
     name: Option<String>,
+    /// A real recording's files, each part's file name its path inside the recording
+    /// (`Left Foot 64F0EBCE (UDP)/Quaternion.csv`, `MT_..._00B421E6.txt`, `Qualisys.c3d`): x-IMU3
+    /// unit folders, x-io inertial CSVs, Xsens MT Manager / DOT files, at most one C3D or TRC file.
+    /// One session; not combined with `file`, `asf` or `amc`.
+    #[schema(value_type = Option<Vec<String>>, format = Binary)]
+    recording: Option<Vec<Vec<u8>>>,
+    /// Recording: `UNIT=SEGMENT` pairs, comma-separated, for units whose names do not say their
+    /// segment (`ignore` leaves one out).
+    segments: Option<String>,
+    /// Recording: grid rate in Hz (default the fastest unit's).
+    rate: Option<f64>,
+    /// Recording: longest packet-loss gap bridged, seconds (default 0.1).
+    max_gap: Option<f64>,
+    /// Recording: sample rate of an x-IMU CSV without time.
+    raw_rate: Option<f64>,
+    /// Recording: the pelvis markers (comma-separated) of the optical root.
+    pelvis_markers: Option<String>,
+    /// Recording: vertical axis of the optical file, `z` or `y`.
+    vertical: Option<String>,
+    /// Recording: optical clock offset in seconds (default estimated).
+    optical_offset: Option<f64>,
 }
 
 fn parse_opt<T: std::str::FromStr>(field: &str, v: &str) -> ApiResult<T>
@@ -113,11 +136,12 @@ pub async fn read_multipart(mut mp: Multipart) -> ApiResult<(Upload, Vec<Vec<u8>
         parts.push(file_name.clone().unwrap_or_default().into_bytes());
         let fname = || file_name.clone().unwrap_or_else(|| name.clone());
         match name.as_str() {
-            "file" | "asf" | "amc" => {
+            "file" | "asf" | "amc" | "recording" => {
                 // The fingerprint takes a digest of big parts, not a copy.
                 parts.push(crate::storage::sha256_hex(&bytes).into_bytes());
                 match name.as_str() {
                     "file" => up.files.push((fname(), bytes)),
+                    "recording" => up.recording.push((fname(), bytes)),
                     "asf" if up.asf.is_some() => {
                         return Err(ApiError::invalid("asf", "only one asf part per upload"));
                     }
@@ -169,6 +193,8 @@ pub async fn read_multipart(mut mp: Multipart) -> ApiResult<(Upload, Vec<Vec<u8>
                 limits::check_name("name", &n)?;
                 opts.name = Some(n)
             }
+            "segments" | "rate" | "max_gap" | "raw_rate" | "pelvis_markers" | "vertical"
+            | "optical_offset" => recording_option(&mut up.recording_opts, &name, &text)?,
             other => {
                 return Err(ApiError::invalid(
                     other,
@@ -179,6 +205,69 @@ pub async fn read_multipart(mut mp: Multipart) -> ApiResult<(Upload, Vec<Vec<u8>
     }
     up.check()?;
     Ok((up, parts))
+}
+
+/// A positive, finite number of a multipart text part.
+fn positive(field: &str, text: &str) -> ApiResult<f64> {
+    let v: f64 = parse_opt(field, text)?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(ApiError::invalid(
+            field,
+            format!("{field} must be a positive number"),
+        ));
+    }
+    Ok(v)
+}
+
+/// One option of a recording upload.
+fn recording_option(o: &mut RecordingOptions, name: &str, text: &str) -> ApiResult<()> {
+    let list = || -> Vec<String> {
+        text.split(',')
+            .map(|s| s.trim().to_string())
+            .filter(|s| !s.is_empty())
+            .collect()
+    };
+    match name {
+        "segments" => {
+            for pair in list() {
+                let (u, s) = pair.split_once('=').ok_or_else(|| {
+                    ApiError::invalid(
+                        "segments",
+                        format!("segments: {pair:?}: expected UNIT=SEGMENT (comma-separated)"),
+                    )
+                })?;
+                o.segments
+                    .push((u.trim().to_string(), s.trim().to_string()));
+            }
+        }
+        "rate" => o.rate_hz = Some(positive(name, text)?),
+        "max_gap" => o.max_gap_s = Some(positive(name, text)?),
+        "raw_rate" => o.raw_rate_hz = Some(positive(name, text)?),
+        "pelvis_markers" => o.pelvis_markers = Some(list()),
+        "vertical" => {
+            o.vertical = Some(match text.trim() {
+                "z" | "Z" => Vertical::Z,
+                "y" | "Y" => Vertical::Y,
+                other => {
+                    return Err(ApiError::invalid(
+                        "vertical",
+                        format!("vertical: expected z or y, got {other:?}"),
+                    ));
+                }
+            })
+        }
+        _ => {
+            let v: f64 = parse_opt(name, text)?;
+            if !v.is_finite() {
+                return Err(ApiError::invalid(
+                    name,
+                    format!("{name} must be a finite number"),
+                ));
+            }
+            o.optical_offset_s = Some(v)
+        }
+    }
+    Ok(())
 }
 
 /// The parsing of an upload, to run off the async runtime.

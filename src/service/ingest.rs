@@ -254,6 +254,9 @@ pub struct Upload {
     pub asf: Option<(String, bytes::Bytes)>,
     pub amcs: Vec<(String, bytes::Bytes)>,
     pub opts: MocapOptions,
+    /// `(path inside the recording, bytes)` of a real recording's files: one session.
+    pub recording: Vec<(String, bytes::Bytes)>,
+    pub recording_opts: super::recording::RecordingOptions,
 }
 
 /// The kind of a file, by its extension.
@@ -300,6 +303,18 @@ fn text(field: &str, file: &str, b: bytes::Bytes) -> ServiceResult<String> {
 impl Upload {
     /// Checks the shape of the upload (which parts go together) before any parsing.
     pub fn check(&self) -> ServiceResult<()> {
+        if !self.recording.is_empty() {
+            if !self.files.is_empty() || self.asf.is_some() || !self.amcs.is_empty() {
+                return Err(ServiceError::invalid(
+                    "recording",
+                    "a recording upload holds one recording's files only (no file, asf or amc parts)",
+                ));
+            }
+            for (name, _) in &self.recording {
+                super::recording::part_path(name)?;
+            }
+            return Ok(());
+        }
         if self.asf.is_some() == self.amcs.is_empty() {
             return Err(ServiceError::invalid(
                 if self.asf.is_some() { "amc" } else { "asf" },
@@ -326,6 +341,13 @@ impl Upload {
     /// and its session on top of the upload's bytes.
     pub fn sessions(self) -> ServiceResult<Vec<NewSession>> {
         self.check()?;
+        if !self.recording.is_empty() {
+            let mut ro = self.recording_opts;
+            ro.name = ro.name.or(self.opts.name);
+            let s = super::recording::session_of(self.recording, &ro)?;
+            let file = s.name.clone();
+            return Ok(vec![prepare(&file, "recording", &s)?]);
+        }
         let mut out = Vec::new();
         for (f, bytes) in self.files {
             let source = source_of(&f)?;

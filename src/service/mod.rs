@@ -11,6 +11,7 @@ pub mod limits;
 pub mod live;
 pub mod messages;
 pub mod metrics;
+pub mod recording;
 
 use crate::core::model::TranslationModel;
 use crate::storage::{IdemClaim, Role, Store, sha256_hex};
