@@ -74,7 +74,10 @@ async fn a_real_recording_uploads_as_one_session() {
     // The stored body is the same session as the local import (the name aside).
     let sid = row["id"].as_i64().unwrap();
     let (st, stored) = s
-        .get(&format!("/api/v1/subjects/{id}/sessions/{sid}/frames"), &s.admin)
+        .get(
+            &format!("/api/v1/subjects/{id}/sessions/{sid}/frames"),
+            &s.admin,
+        )
         .await;
     assert_eq!(st, 200, "{stored}");
     let first = &stored["frames"][10]["orientations"][3]["quat"];
@@ -164,5 +167,32 @@ async fn a_real_recording_uploads_as_one_session() {
         );
     let (st, e) = upload(&s, id, mixed).await;
     assert_eq!(st, 400, "{e}");
+    s.stop().await;
+}
+
+/// A session file whose times are microseconds (as a gateway's device clock writes them) is
+/// refused with the unit named, instead of every interval becoming a gap.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn microsecond_times_are_refused_with_the_unit() {
+    let mut s = TestServer::start("upload-us").await;
+    let (_, subj) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "us"}))
+        .await;
+    let id = subj["id"].as_i64().unwrap();
+    let p = common::data_file("cmu/subject16_snu_retargeted_30fps/16_15.bvh");
+    let opts = posetrack::protocols::LoadOptions::default();
+    let mut session = posetrack::protocols::load_session(&p, &opts).unwrap();
+    for f in &mut session.frames {
+        f.t *= 1e6;
+    }
+    let body: Value =
+        serde_json::from_str(&posetrack::formats::json::session_to_json(&session)).unwrap();
+    let (st, e) = s
+        .post(&format!("/api/v1/subjects/{id}/sessions"), &s.admin, &body)
+        .await;
+    assert_eq!(st, 400, "{e}");
+    let msg = e["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("looks like microseconds"), "{e}");
+    assert_eq!(e["error"]["details"]["field"], json!("frames[].t"), "{e}");
     s.stop().await;
 }

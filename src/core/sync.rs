@@ -256,6 +256,26 @@ pub fn median_interval(t: &[f64]) -> Option<f64> {
     Some(*m)
 }
 
+/// Checks that times declared in seconds look like seconds: `Err` with the message when their
+/// median interval fits another unit (microsecond timestamps at 100 Hz step by 10,000 "seconds",
+/// which every consumer would take for gaps, the subject standing still).
+pub fn check_seconds(t: &[f64]) -> Result<(), String> {
+    match guess_time_unit(t) {
+        Some(u) if u != TimeUnit::Seconds => Err(format!(
+            "times must be in seconds, but their median interval {} looks like {}: convert them \
+             (divide by {:e})",
+            median_interval(t).unwrap_or(f64::NAN),
+            match u {
+                TimeUnit::Milliseconds => "milliseconds",
+                TimeUnit::Microseconds => "microseconds",
+                _ => "nanoseconds",
+            },
+            1.0 / u.seconds()
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// The unit that makes the median interval of `t` that of a rate between 1 and 2,000 Hz (an
 /// interval of 0.5 ms to 1 s), trying seconds, then milliseconds, microseconds, nanoseconds. The
 /// ranges of neighbouring units overlap only for a median of 0.5 - 1 (fitting as seconds at 1 - 2
@@ -334,6 +354,22 @@ pub fn estimate_offset(a: &[f64], b: &[f64], dt: f64, max_lag_s: f64) -> Option<
 
 #[cfg(test)]
 mod tests {
+
+    /// 100 Hz in seconds passes; the same in microseconds and milliseconds is refused naming
+    /// the unit and the factor.
+    #[test]
+    fn check_seconds_names_the_unit() {
+        let t: Vec<f64> = (0..50).map(|i| i as f64 * 0.01).collect();
+        assert_eq!(check_seconds(&t), Ok(()));
+        let us: Vec<f64> = t.iter().map(|x| x * 1e6).collect();
+        let e = check_seconds(&us).unwrap_err();
+        assert!(
+            e.contains("looks like microseconds") && e.contains("1e6"),
+            "{e}"
+        );
+        let ms: Vec<f64> = t.iter().map(|x| x * 1e3).collect();
+        assert!(check_seconds(&ms).unwrap_err().contains("milliseconds"));
+    }
     use super::*;
     use crate::core::rng::Rng;
     use std::f64::consts::{FRAC_PI_4, PI};

@@ -227,6 +227,17 @@ pub fn prepare(file: &str, source: &str, s: &CaptureSession) -> ServiceResult<Ne
             format!("{file}: {e}"),
         )
     })?;
+    let times: Vec<f64> = s.frames.iter().map(|f| f.t).collect();
+    crate::core::sync::check_seconds(&times).map_err(|m| {
+        ServiceError::invalid_at(
+            Location {
+                field: "frames[].t".into(),
+                file: Some(file.to_string()),
+                ..Location::default()
+            },
+            format!("{file}: frames: {m}"),
+        )
+    })?;
     let distance = if s.has_ground_truth() {
         Some(s.distance_travelled())
     } else {
