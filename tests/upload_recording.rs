@@ -128,6 +128,25 @@ async fn a_real_recording_uploads_as_one_session() {
             .contains("relative path"),
         "{e}"
     );
+    // A file where another part needs a folder: 400, not a server error.
+    let clash = reqwest::multipart::Form::new()
+        .part(
+            "recording",
+            reqwest::multipart::Part::bytes(b"x".to_vec()).file_name("a.csv"),
+        )
+        .part(
+            "recording",
+            reqwest::multipart::Part::bytes(b"y".to_vec()).file_name("a.csv/b.csv"),
+        );
+    let (st, e) = upload(&s, id, clash).await;
+    assert_eq!(st, 400, "{e}");
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("cannot be placed"),
+        "{e}"
+    );
     let unit = xio.join("Left Foot 64F0EBCE (UDP)");
     let mut form = reqwest::multipart::Form::new();
     for f in ["Command.json", "Inertial.csv", "Magnetometer.csv"] {

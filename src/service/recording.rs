@@ -15,6 +15,10 @@ use std::path::{Component, Path, PathBuf};
 /// Deepest path inside an uploaded recording: a recording folder, a unit folder, a file.
 pub const MAX_DEPTH: usize = 3;
 
+/// Longest name of one folder or file in a recording part's path, bytes (file systems allow
+/// 255; vendor names are under 60).
+pub const MAX_NAME_BYTES: usize = 128;
+
 /// The options of a recording upload (the multipart text parts beside the `recording` parts).
 #[derive(Clone, Debug, Default)]
 pub struct RecordingOptions {
@@ -47,6 +51,18 @@ pub fn part_path(name: &str) -> ServiceResult<PathBuf> {
     let mut out = PathBuf::new();
     for c in p.components() {
         match c {
+            Component::Normal(s)
+                if s.len() > MAX_NAME_BYTES || s.to_string_lossy().contains('\0') =>
+            {
+                return Err(invalid(
+                    "recording",
+                    Some(name),
+                    format!(
+                        "{name:?}: each folder or file name in a recording part's path is at most \
+                         {MAX_NAME_BYTES} bytes, without NUL"
+                    ),
+                ));
+            }
             Component::Normal(s) => out.push(s),
             Component::CurDir => {}
             _ => {
@@ -201,7 +217,16 @@ mod tests {
             PathBuf::from("Left Foot (UDP)/Quaternion.csv")
         );
         assert_eq!(part_path("./a.txt").unwrap(), PathBuf::from("a.txt"));
-        for bad in ["../etc/passwd", "/etc/passwd", "a/../../b", "", "a/b/c/d"] {
+        let long = "x".repeat(MAX_NAME_BYTES + 1);
+        for bad in [
+            "../etc/passwd",
+            "/etc/passwd",
+            "a/../../b",
+            "",
+            "a/b/c/d",
+            &long,
+            "a\0b",
+        ] {
             let e = part_path(bad).unwrap_err().to_string();
             assert!(e.contains("recording part"), "{bad}: {e}");
         }
