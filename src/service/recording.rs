@@ -173,12 +173,19 @@ pub fn session_of(
                 format!("{name:?}: two parts with the same path"),
             ));
         }
-        if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent)
-                .map_err(|e| ServiceError::internal(format!("scratch: {e}")))?;
+        // A path clashing with another part's (a file where a folder must be) is the upload's
+        // fault; the scratch directory itself was made above.
+        let placed = path
+            .parent()
+            .map_or(Ok(()), std::fs::create_dir_all)
+            .and_then(|_| std::fs::write(&path, bytes));
+        if let Err(e) = placed {
+            return Err(invalid(
+                "recording",
+                Some(name),
+                format!("{name:?}: cannot be placed beside the other parts ({e})"),
+            ));
         }
-        std::fs::write(&path, bytes)
-            .map_err(|e| ServiceError::internal(format!("scratch: {e}")))?;
         let top = dir.0.join(
             rel.components()
                 .next()
