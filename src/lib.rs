@@ -17,6 +17,7 @@
 pub mod cli;
 pub mod client;
 pub mod core;
+pub mod field;
 pub mod formats;
 pub mod http;
 pub mod protocols;

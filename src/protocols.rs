@@ -3,13 +3,19 @@
 //!
 //! This is the layer between the pure engine ([`crate::core`]) and the callers that read files
 //! (the command line now, the service later). Mocap files become sessions through the virtual
-//! sensors; session files (JSON, CSV) are read as they are.
+//! sensors; session files (JSON, CSV) are read as they are. Under the `field` preset a mocap file
+//! becomes a field recording (per-device streams) first, and a session through
+//! [`crate::field`]'s pipeline ([`LoadOptions::field`]: sync and calibration on, or off).
 
 use crate::core::eval::{EvalError, TrialEvaluation, evaluate_session};
 use crate::core::metrics::{ProtocolSummary, TrialMetrics, summarize};
 use crate::core::model::{FitError, TrainParams, TranslationModel, train};
-use crate::core::sensors::{NoisePreset, VirtualSensorSpec, synthesize};
+use crate::core::sensors::{
+    FieldSession, NoisePreset, VirtualSensorSpec, synthesize, synthesize_field,
+};
 use crate::core::session::CaptureSession;
+use crate::core::skeleton::Motion;
+use crate::field::{self, FieldOptions};
 use crate::formats;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -124,6 +130,8 @@ pub struct LoadOptions {
     /// The ASF skeleton for AMC files; by default `<subject>.asf` beside the AMC file, where the
     /// subject is the part of the AMC file name before `_`.
     pub asf: Option<PathBuf>,
+    /// Under the `field` preset: how the per-device streams become a session.
+    pub field: FieldOptions,
 }
 
 impl Default for LoadOptions {
@@ -132,6 +140,7 @@ impl Default for LoadOptions {
             sensors: VirtualSensorSpec::default(),
             bvh_scale: formats::bvh::BvhOptions::default().scale,
             asf: None,
+            field: FieldOptions::default(),
         }
     }
 }
@@ -172,25 +181,23 @@ pub fn trial_name(path: &Path) -> String {
         .unwrap_or_default()
 }
 
-/// Reads one file as a session: `.bvh` and `.amc` through the virtual sensors (named after the
-/// file stem, which also picks the noise stream), `.json` and `.csv` as session files.
-pub fn load_session(path: &Path, opts: &LoadOptions) -> Result<CaptureSession, LoadError> {
+/// Reads a mocap file (`.bvh`, or `.amc` with its ASF) as a motion; `None` for other files.
+fn read_motion(path: &Path, opts: &LoadOptions) -> Option<Result<Motion, LoadError>> {
     let ext = path
         .extension()
         .map(|e| e.to_string_lossy().to_ascii_lowercase())
         .unwrap_or_default();
     let name = trial_name(path);
     match ext.as_str() {
-        "bvh" => {
-            let m = formats::bvh::read_bvh(
+        "bvh" => Some(
+            formats::bvh::read_bvh(
                 path,
                 &formats::bvh::BvhOptions {
                     scale: opts.bvh_scale,
                 },
             )
-            .map_err(|e| load_err(path, e))?;
-            synthesize(&m, &opts.sensors, &name).map_err(|e| load_err(path, e))
-        }
+            .map_err(|e| load_err(path, e)),
+        ),
         "amc" => {
             let asf = match &opts.asf {
                 Some(a) => a.clone(),
@@ -199,14 +206,38 @@ pub fn load_session(path: &Path, opts: &LoadOptions) -> Result<CaptureSession, L
                     path.with_file_name(format!("{subject}.asf"))
                 }
             };
-            let m = formats::asf_amc::read_asf_amc(
-                &asf,
-                path,
-                &formats::asf_amc::AsfOptions::default(),
+            Some(
+                formats::asf_amc::read_asf_amc(
+                    &asf,
+                    path,
+                    &formats::asf_amc::AsfOptions::default(),
+                )
+                .map_err(|e| load_err(path, e)),
             )
-            .map_err(|e| load_err(path, e))?;
-            synthesize(&m, &opts.sensors, &name).map_err(|e| load_err(path, e))
         }
+        _ => None,
+    }
+}
+
+/// Reads one file as a session: `.bvh` and `.amc` through the virtual sensors (named after the
+/// file stem, which also picks the noise stream; under the `field` preset through
+/// [`load_field_recording`] and `opts.field`'s pipeline), `.json` and `.csv` as session files.
+pub fn load_session(path: &Path, opts: &LoadOptions) -> Result<CaptureSession, LoadError> {
+    if let Some(m) = read_motion(path, opts) {
+        let m = m?;
+        let name = trial_name(path);
+        return if opts.sensors.noise == NoisePreset::Field {
+            let fs = synthesize_field(&m, &opts.sensors, &name).map_err(|e| load_err(path, e))?;
+            field::to_session(&fs, &opts.field).map_err(|e| load_err(path, e))
+        } else {
+            synthesize(&m, &opts.sensors, &name).map_err(|e| load_err(path, e))
+        };
+    }
+    let ext = path
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
+    match ext.as_str() {
         "json" => formats::json::read_session_json(path).map_err(|e| load_err(path, e)),
         "csv" => formats::csv::read_session_csv(path).map_err(|e| load_err(path, e)),
         _ => Err(load_err(
@@ -214,6 +245,18 @@ pub fn load_session(path: &Path, opts: &LoadOptions) -> Result<CaptureSession, L
             "unknown file type: expected .bvh, .amc, .json or .csv",
         )),
     }
+}
+
+/// Reads a mocap file as a field recording (per-device streams on their own clocks, named after
+/// the file stem) with `opts.sensors`, whatever its preset.
+pub fn load_field_recording(path: &Path, opts: &LoadOptions) -> Result<FieldSession, LoadError> {
+    let m = read_motion(path, opts).unwrap_or_else(|| {
+        Err(load_err(
+            path,
+            "a field recording is simulated from .bvh or .amc",
+        ))
+    })?;
+    synthesize_field(&m, &opts.sensors, &trial_name(path)).map_err(|e| load_err(path, e))
 }
 
 /// The per-method figures of one trial, as `posetrack eval --json` prints them.

@@ -5,6 +5,7 @@ use crate::core::features::FeatureEncoding;
 use crate::core::kmeans::KMeansAlgorithm;
 use crate::core::model::{ClusterCount, TrainParams};
 use crate::core::sensors::NoisePreset;
+use crate::field::{ClockCorrection, FieldPipeline};
 use crate::protocols::{self, LoadOptions, Protocol, Report, Split};
 use clap::Args;
 use std::fmt::Write as _;
@@ -54,9 +55,23 @@ pub struct EvalArgs {
     /// Ridge regularisation strength (beyond the paper).
     #[arg(long, default_value_t = 0.0)]
     ridge: f64,
-    /// Sensor error preset of the virtual sensors (mocap inputs only).
+    /// Sensor error preset of the virtual sensors (mocap inputs only): ideal, mems, or field (mems
+    /// plus mounting misalignment, own clocks and rates, bursty packet loss, heading drift and a
+    /// standing prefix; the streams are synced and calibrated unless --no-sync-calibration).
     #[arg(long, default_value = "ideal")]
     noise: NoisePreset,
+    /// With --noise field: pair the devices' samples by position and keep the raw sensor
+    /// orientations, as a user without sync and calibration would.
+    #[arg(long)]
+    no_sync_calibration: bool,
+    /// With --noise field: remove the simulated clock offsets before resampling (`known`; a
+    /// receiver does not have them, this measures what they cost) or not (`ignore`).
+    #[arg(long, default_value = "ignore")]
+    field_clock: ClockCorrection,
+    /// With --noise field: let the calibration take the subject's heading from the optical
+    /// positions instead of the knees (every session, training and test).
+    #[arg(long)]
+    field_optical_heading: bool,
     /// Seed of the sensor errors and of k-means.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -97,7 +112,23 @@ impl EvalArgs {
 pub fn run(args: EvalArgs) -> Result<(), Box<dyn std::error::Error>> {
     let params = args.params();
     params.check()?;
-    let opts = LoadOptions::with_noise(args.noise, args.seed);
+    let mut opts = LoadOptions::with_noise(args.noise, args.seed);
+    if args.noise != NoisePreset::Field
+        && (args.no_sync_calibration
+            || args.field_optical_heading
+            || args.field_clock != ClockCorrection::Ignore)
+    {
+        return Err(
+            "--no-sync-calibration, --field-clock and --field-optical-heading apply to --noise \
+             field only"
+                .into(),
+        );
+    }
+    opts.field.optical_heading = args.field_optical_heading;
+    if args.no_sync_calibration {
+        opts.field.pipeline = FieldPipeline::Off;
+    }
+    opts.field.clock = args.field_clock;
     let splits = match args.protocol {
         Some(p) => p.splits(&args.data),
         None => vec![Split {
