@@ -75,7 +75,7 @@ fn kinds(c: &posetrack::core::calibration::Calibration) -> Vec<FindingKind> {
     c.findings.iter().map(|f| f.kind).collect()
 }
 
-/// The x-io units: standing still for the first 1.9 s, then walking (with kicks and two turns).
+/// The x-io units: standing still for the first 1.7-1.9 s, then walking (with kicks and two turns).
 /// The calibration finds both, takes the heading from the knees, and refuses nothing; the thighs
 /// swapped by name give knees that bend backwards, which it refuses.
 #[test]
@@ -84,12 +84,12 @@ fn x_io_calibrates_and_refuses_swapped_thighs() {
     let c = calibrate(&s, &CalibrationOptions::default()).unwrap();
     eprintln!("x-io: {c:#?}");
     assert!(
-        c.standing.start_s < 0.05 && (c.standing.end_s - 1.86).abs() < 0.1,
+        c.standing.start_s < 0.05 && (1.65..1.95).contains(&c.standing.end_s),
         "{:?}",
         c.standing
     );
     let w = c.walk.unwrap();
-    assert!((w.start_s - 1.88).abs() < 0.1, "{w:?}");
+    assert!((1.65..2.0).contains(&w.start_s), "{w:?}");
     assert_eq!(c.heading_from, HeadingSource::Knees);
     c.check().unwrap();
     // Every leg device swings: thighs and shanks tilt by tens of degrees while walking.

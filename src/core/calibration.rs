@@ -73,8 +73,9 @@ pub struct CalibrationOptions {
     pub walk: Option<Interval>,
     /// Shortest standing interval found automatically, seconds.
     pub min_standing_s: f64,
-    /// Fastest rotation of any device counted as still, rad/s. 0.5 rad/s (29°/s): quiet standing
-    /// sways by a few degrees per second; the slowest walking thigh turns at over 1 rad/s.
+    /// Fastest rotation of any device counted as still, rad/s (over 0.2 s chords, see
+    /// `still_frames`). 0.3 rad/s (17°/s): quiet standing sways by a few degrees per second and
+    /// MEMS noise adds about 0.1 rad/s; the slowest walking thigh turns at over 1 rad/s.
     pub still_rad_s: f64,
     /// Longest walk used, seconds (the heading wants its straight start; turns come later).
     pub max_walk_s: f64,
@@ -96,7 +97,7 @@ impl Default for CalibrationOptions {
             standing: None,
             walk: None,
             min_standing_s: 1.0,
-            still_rad_s: 0.5,
+            still_rad_s: 0.3,
             max_walk_s: 10.0,
             min_walk_s: 2.0,
             moving_deg: 8.0,
@@ -273,26 +274,29 @@ fn speed(q: &[Vec<UnitQuaternion<f64>>], t: &[f64], i: usize) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// Per frame: is every device still? Speeds are averaged over ±0.1 s so one noisy sample does
-/// not break a stance, nor one quiet sample make a walk still.
+/// Per frame: is every device still? A device's speed at a frame is its rotation between the
+/// frames 0.1 s either side over the time between them: a chord over 0.2 s, so that orientation
+/// noise (0.5° per angle of a MEMS unit makes frame-to-frame speeds of 0.5 rad/s at 30 Hz and
+/// more at higher rates) adds only about 0.1 rad/s, while walking turns a thigh at over 1 rad/s.
 fn still_frames(q: &[Vec<UnitQuaternion<f64>>], t: &[f64], limit: f64) -> Vec<bool> {
     let n = t.len();
-    if n < 2 {
-        return vec![true; n];
-    }
-    let sp: Vec<f64> = (0..n - 1).map(|i| speed(q, t, i)).collect();
+    let (mut lo, mut hi) = (0usize, 0usize);
     (0..n)
         .map(|i| {
-            let (mut s, mut k) = (0.0, 0);
-            for (j, v) in sp.iter().enumerate() {
-                if (t[j] - t[i]).abs() <= 0.1 {
-                    s += v;
-                    k += 1;
-                } else if t[j] > t[i] + 0.1 {
-                    break;
-                }
+            while t[lo] < t[i] - 0.1 {
+                lo += 1;
             }
-            k == 0 || s / (k as f64) < limit
+            while hi + 1 < n && t[hi + 1] <= t[i] + 0.1 {
+                hi += 1;
+            }
+            if hi <= lo {
+                return true;
+            }
+            let dt = t[hi] - t[lo];
+            q[lo]
+                .iter()
+                .zip(&q[hi])
+                .all(|(a, b)| a.angle_to(b) / dt < limit)
         })
         .collect()
 }
@@ -686,6 +690,18 @@ fn detrend(x: &[f64], t: &[f64], half: f64) -> Vec<f64> {
     out
 }
 
+/// The part of the walk the left/right correlation looks at, seconds (its straight start).
+const SWAP_WINDOW_S: f64 = 10.0;
+/// The shortest walk the correlation is judged on, seconds (about three strides).
+const SWAP_MIN_S: f64 = 3.0;
+/// The correlation above which left and right are flagged as swapped, and above which the
+/// calibration is refused. Measured (first 10 s of walks of at least 3 s): S16 walks -0.9 to
+/// +0.35 under the `field` preset, the SNU long walks -0.13 to +0.55 (`walk_normal_style_3`, a
+/// style variant), the MTw walk -0.16, the x-io walk +0.20; the S16 legs swapped +0.80 to +0.90.
+/// So the sign is a gait's tendency, not a law: above 0.5 it is flagged, above 0.75 refused.
+const SWAP_CORRELATION: f64 = 0.5;
+const SWAP_REFUSE: f64 = 0.75;
+
 /// The left/right checks; returns the pelvis-hip correlation where it could be formed.
 fn check_left_right(w: &WalkView, findings: &mut Vec<Finding>) -> Option<f64> {
     let pelvis = w.device("pelvis");
@@ -734,11 +750,28 @@ fn check_left_right(w: &WalkView, findings: &mut Vec<Finding>) -> Option<f64> {
     };
     let (pl, pr) = (w.pitch(l, Some(p)), w.pitch(r, Some(p)));
     let diff: Vec<f64> = pl.iter().zip(&pr).map(|(a, b)| a - b).collect();
-    let c = correlation(&detrend(&yaw, &w.t, 0.6), &detrend(&diff, &w.t, 0.6))?;
-    if c > 0.3 {
+    // The first SWAP_WINDOW_S of the walk, and at least SWAP_MIN_S of it: on shorter walks, and
+    // runs, the correlation is noise (S16's 1 - 2 s runs give -0.4 to +0.74).
+    let m =
+        w.t.iter()
+            .take_while(|&&x| x - w.t[0] <= SWAP_WINDOW_S)
+            .count();
+    if w.t[m - 1] - w.t[0] < SWAP_MIN_S {
+        return None;
+    }
+    let c = correlation(
+        &detrend(&yaw[..m], &w.t[..m], 0.6),
+        &detrend(&diff[..m], &w.t[..m], 0.6),
+    )?;
+    if c > SWAP_CORRELATION {
+        let refuse = c > SWAP_REFUSE;
         findings.push(Finding {
             kind: FindingKind::LeftRightSwap,
-            severity: Severity::Error,
+            severity: if refuse {
+                Severity::Error
+            } else {
+                Severity::Warning
+            },
             devices: vec![
                 w.session.devices[l].name.clone(),
                 w.session.devices[r].name.clone(),
@@ -746,8 +779,12 @@ fn check_left_right(w: &WalkView, findings: &mut Vec<Finding>) -> Option<f64> {
             message: format!(
                 "left and right look swapped: the pelvis turns with the hip flexing ahead \
                  (correlation of pelvis yaw with left-minus-right hip flexion {c:+.2}; a gait \
-                 gives a negative one), so the left leg's devices are on the right leg: swap \
-                 their names"
+                 gives a negative one){}",
+                if refuse {
+                    ", so the left leg's devices are on the right leg: swap their names"
+                } else {
+                    "; some gaits do too: check the devices' names"
+                }
             ),
         });
     }
