@@ -8,6 +8,7 @@ mod eval;
 mod import;
 mod serve;
 mod train;
+mod track;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -31,6 +32,9 @@ pub enum Command {
     Calibrate(calibrate::CalibrateArgs),
     /// Train a model on calibration sessions (or the S16 trials) and write it as JSON.
     Train(train::TrainArgs),
+    /// Track a session without ground truth offline with a trained model and write the track
+    /// (CSV, JSON or GeoJSON).
+    Track(track::TrackArgs),
     /// Run the HTTP and WebSocket service on a SQLite database.
     Serve(serve::ServeArgs),
     /// Manage access tokens.
@@ -51,6 +55,7 @@ pub fn main() -> ExitCode {
         Command::Import(a) => import::run(a),
         Command::Calibrate(a) => calibrate::run(a),
         Command::Train(a) => train::run(a),
+        Command::Track(a) => track::run(a),
         Command::Serve(a) => serve::serve(a),
         Command::Token(c) => serve::token(c),
         Command::Openapi => serve::openapi(),

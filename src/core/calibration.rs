@@ -265,15 +265,6 @@ fn mean_rotation(qs: impl Iterator<Item = UnitQuaternion<f64>>) -> Option<UnitQu
     quat_from_wxyz([acc.w, acc.i, acc.j, acc.k])
 }
 
-/// Largest angular speed of any device between frames `i` and `i + 1`, rad/s.
-fn speed(q: &[Vec<UnitQuaternion<f64>>], t: &[f64], i: usize) -> f64 {
-    let dt = t[i + 1] - t[i];
-    q[i].iter()
-        .zip(&q[i + 1])
-        .map(|(a, b)| a.angle_to(b) / dt)
-        .fold(0.0, f64::max)
-}
-
 /// Per frame: is every device still? A device's speed at a frame is its rotation between the
 /// frames 0.1 s either side over the time between them: a chord over 0.2 s, so that orientation
 /// noise (0.5° per angle of a MEMS unit makes frame-to-frame speeds of 0.5 rad/s at 30 Hz and
@@ -323,30 +314,38 @@ fn find_standing(t: &[f64], still: &[bool], min_s: f64) -> Option<Interval> {
     None
 }
 
-/// From the first moving frame after `after`, up to `max_s`, until a still stretch of a second.
-fn find_walk(t: &[f64], still: &[bool], after: f64, max_s: f64) -> Option<Interval> {
-    let first = (0..t.len()).find(|&i| t[i] > after && !still[i])?;
-    let mut end = first;
-    let mut still_since: Option<usize> = None;
-    for i in first..t.len() {
-        if t[i] - t[first] > max_s {
-            break;
-        }
-        if still[i] {
-            let s = *still_since.get_or_insert(i);
-            if t[i] - t[s] >= 1.0 {
-                end = s;
+/// From the first moving frame after `after`, up to `max_s`, until a still stretch of a second;
+/// a burst of motion shorter than `min_s` (a shuffle, a weight shift) is passed over and the
+/// search goes on after it.
+fn find_walk(t: &[f64], still: &[bool], after: f64, max_s: f64, min_s: f64) -> Option<Interval> {
+    let mut from = after;
+    loop {
+        let first = (0..t.len()).find(|&i| t[i] > from && !still[i])?;
+        let mut end = first;
+        let mut still_since: Option<usize> = None;
+        for i in first..t.len() {
+            if t[i] - t[first] > max_s {
                 break;
             }
-        } else {
-            still_since = None;
+            if still[i] {
+                let s = *still_since.get_or_insert(i);
+                if t[i] - t[s] >= 1.0 {
+                    end = s;
+                    break;
+                }
+            } else {
+                still_since = None;
+            }
+            end = i;
         }
-        end = i;
+        if t[end] - t[first] >= min_s || end + 1 >= t.len() {
+            return Some(Interval {
+                start_s: t[first],
+                end_s: t[end],
+            });
+        }
+        from = t[end];
     }
-    Some(Interval {
-        start_s: t[first],
-        end_s: t[end],
-    })
 }
 
 fn deg(x: f64) -> f64 {
@@ -404,7 +403,7 @@ pub fn calibrate(
             check_interval("walk", &w, &t)?;
             Some(w)
         }
-        None => find_walk(&t, &still, standing.end_s, opts.max_walk_s),
+        None => find_walk(&t, &still, standing.end_s, opts.max_walk_s, opts.min_walk_s),
     }
     .filter(|w| w.duration() >= opts.min_walk_s);
     let in_walk: Vec<usize> = match walk {

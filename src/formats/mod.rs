@@ -11,6 +11,7 @@ pub mod csv;
 pub mod import;
 pub mod json;
 pub mod recording;
+pub mod track;
 pub mod trc;
 pub mod xio;
 pub mod xsens;

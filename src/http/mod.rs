@@ -2,6 +2,7 @@
 //! interactive docs at `/docs`, the static pages at `/`, and the server's start and graceful stop.
 
 pub mod auth;
+pub mod calibrations;
 pub mod error;
 pub mod evaluations;
 pub mod extract;
@@ -11,6 +12,7 @@ pub mod models;
 pub mod positions;
 pub mod sessions;
 pub mod subjects;
+pub mod tracks;
 pub mod ws_gateway;
 pub mod ws_live;
 
@@ -49,6 +51,8 @@ pub const MAX_BODY_BYTES: usize = 512 << 20;
         (name = "sessions", description = "Capture sessions (calibration recordings)"),
         (name = "models", description = "Training jobs and model versions"),
         (name = "evaluations", description = "Models against double integration"),
+        (name = "calibrations", description = "Sensor-to-segment calibrations: made from a session or uploaded, versioned, attached to sessions"),
+        (name = "tracks", description = "Tracking stored sessions offline, with or without ground truth"),
         (name = "positions", description = "Live and past positions"),
         (name = "live", description = "WebSockets for gateways and operators"),
         (name = "access", description = "Tokens"),
@@ -109,12 +113,27 @@ fn api() -> OpenApiRouter<Arc<AppState>> {
         .routes(routes!(models::download_model))
         .routes(routes!(models::activate))
         .routes(routes!(models::get_job))
+        .routes(routes!(calibrations::calibrate_session))
+        .routes(routes!(
+            calibrations::upload_calibration,
+            calibrations::list_calibrations
+        ))
+        .routes(routes!(calibrations::get_calibration))
+        .routes(routes!(calibrations::activate_calibration))
+        .routes(routes!(
+            calibrations::attach_calibration,
+            calibrations::session_calibration,
+            calibrations::detach_calibration
+        ))
         .routes(routes!(evaluations::create_evaluation))
         .routes(routes!(evaluations::get_evaluation))
         .routes(routes!(evaluations::list_evaluations))
         .routes(routes!(positions::position))
         .routes(routes!(positions::positions))
         .routes(routes!(positions::track))
+        .routes(routes!(tracks::start_track))
+        .routes(routes!(tracks::list_tracks))
+        .routes(routes!(tracks::download_track))
         .routes(routes!(ws_gateway::gateway_ws))
         .routes(routes!(ws_live::live_ws))
 }

@@ -13,7 +13,7 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 /// Loads sessions of a subject in the given order; the subject's segment lengths fill in where a
-/// session has none.
+/// session has none, and a session with a calibration attached is read calibrated.
 pub async fn load_sessions(
     store: &Store,
     subject_id: i64,
@@ -38,16 +38,22 @@ pub async fn load_sessions(
         if s.segment_lengths.is_none() {
             s.segment_lengths = lengths;
         }
-        out.push(s);
+        let field = format!("session_ids[{i}]");
+        out.push(super::calibrations::calibrated(store, subject_id, id, s, &field).await?);
     }
     Ok(out)
 }
 
-/// SHA-256 over the stored sessions' digests, in order: what a model was trained on.
+/// SHA-256 over the stored sessions' digests, in order: what a model was trained on. A session
+/// with a calibration attached counts as its digest, `:` and the calibration's digest.
 pub async fn sessions_digest(store: &Store, subject_id: i64, ids: &[i64]) -> ServiceResult<String> {
     let mut all = String::new();
     for &id in ids {
         all.push_str(&store.session(subject_id, id).await?.digest);
+        if let Some(c) = store.session_calibration(subject_id, id).await? {
+            all.push(':');
+            all.push_str(&c.digest);
+        }
         all.push('\n');
     }
     Ok(sha256_hex(all.as_bytes()))

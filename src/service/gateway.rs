@@ -8,11 +8,16 @@
 //! the checkpoint and answers `next_seq = durable_seq + 1`, so the replayed samples get exactly the
 //! estimates (bit for bit) that the gateway may already have received: a seq never names two
 //! different estimates.
+//!
+//! Protocol 2 streams (named devices on their own clocks, raw samples, calibration) pass the same
+//! use cases; what differs, turning device samples into frames, is in [`super::gateway_v2`].
 
 use super::AppState;
-use super::live::{Position, StreamCore, Unit};
+use super::gateway_v2::{self, V2Params, V2Request, V2Stream};
+use super::live::{Position, StreamCore, Unit, WriterPermit};
 use super::messages::{
-    ErrorMsg, EstimateMsg, GatewayOut, SampleItem, SampleMsg, ShedReason, close,
+    DeviceItem, ErrorMsg, EstimateMsg, GatewayIn, GatewayOut, IntervalMsg, OpenedV2, SampleItem,
+    SampleMsg, ShedReason, close,
 };
 use crate::core::model::TranslationModel;
 use crate::core::tracker::{Sample, Tracker, TrackerConfig, TrackerState};
@@ -40,13 +45,17 @@ pub enum StreamError {
     /// Logged; the gateway is told only that the service failed.
     #[error("{0}")]
     Internal(String),
+    /// An `open` the service refuses, with the error message sent before the close (its
+    /// message may be longer than a close reason can be).
+    #[error("{}", .0.message)]
+    Refused(ErrorMsg),
 }
 
 impl StreamError {
     /// The WebSocket close code.
     pub fn close_code(&self) -> u16 {
         match self {
-            StreamError::Protocol(_) => close::PROTOCOL,
+            StreamError::Protocol(_) | StreamError::Refused(_) => close::PROTOCOL,
             StreamError::Forbidden(_) => close::FORBIDDEN,
             StreamError::NotFound(_) => close::NOT_FOUND,
             StreamError::Conflict(_) => close::CONFLICT,
@@ -79,11 +88,82 @@ fn model_error(e: super::error::ServiceError) -> StreamError {
     }
 }
 
-/// What `open` asked for, stored with the stream.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+/// What `open` asked for, stored with the stream (protocol 1's streams store no `v2`, as
+/// before it existed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct OpenParams {
     pub initial_position: Option<[f64; 3]>,
     pub initial_heading: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub v2: Option<V2Params>,
+}
+
+/// An `open` message, sorted into protocol 1's parameters and protocol 2's request.
+pub struct OpenRequest {
+    pub subject_id: i64,
+    pub params: OpenParams,
+    pub v2: Option<V2Request>,
+}
+
+impl OpenRequest {
+    /// From an `open` message; a protocol-1 `open` with protocol 2's fields, or a protocol-2
+    /// `open` without devices, is refused naming the field.
+    pub fn from_message(m: GatewayIn) -> Result<OpenRequest, StreamError> {
+        let GatewayIn::Open {
+            subject_id,
+            initial_position,
+            initial_heading,
+            protocol,
+            devices,
+            quaternion_order,
+            time_unit,
+            rate_hz,
+            calibration_id,
+        } = m
+        else {
+            return Err(StreamError::Protocol("expected open".into()));
+        };
+        let refuse = |field: &str, m: String| {
+            StreamError::Refused(ErrorMsg::bad_message(format!("open: {field}: {m}"), field))
+        };
+        let v2 = match protocol.unwrap_or(1) {
+            1 => {
+                let v2_fields = [
+                    ("devices", devices.is_some()),
+                    ("quaternion_order", quaternion_order.is_some()),
+                    ("time_unit", time_unit.is_some()),
+                    ("rate_hz", rate_hz.is_some()),
+                    ("calibration_id", calibration_id.is_some()),
+                ];
+                if let Some((f, _)) = v2_fields.iter().find(|(_, given)| *given) {
+                    return Err(refuse(f, "only with \"protocol\": 2".into()));
+                }
+                None
+            }
+            2 => Some(V2Request {
+                devices: devices.ok_or_else(|| {
+                    refuse(
+                        "devices",
+                        "protocol 2 needs the list of devices the gateway will send".into(),
+                    )
+                })?,
+                quaternion_order,
+                time_unit,
+                rate_hz,
+                calibration_id,
+            }),
+            p => return Err(refuse("protocol", format!("1 or 2, got {p}"))),
+        };
+        Ok(OpenRequest {
+            subject_id,
+            params: OpenParams {
+                initial_position,
+                initial_heading,
+                v2: None,
+            },
+            v2,
+        })
+    }
 }
 
 /// A stream attached to one connection.
@@ -91,6 +171,8 @@ pub struct Attached {
     pub stream: Arc<Mutex<StreamCore>>,
     pub generation: u64,
     pub opened: GatewayOut,
+    /// 1 or 2 (what the stream was opened with).
+    pub protocol: u32,
 }
 
 fn may_stream(info: &TokenInfo, subject_id: i64) -> bool {
@@ -118,22 +200,47 @@ fn tracker_for(
 }
 
 fn opened(core: &StreamCore, resumed: bool) -> GatewayOut {
-    GatewayOut::Opened {
-        stream_id: core.id.to_string(),
-        subject_id: core.subject_id,
-        model_version: core.model_version,
-        resumed,
-        next_seq: core.next_seq,
-        durable_seq: core.durable.load(Ordering::Acquire),
-        devices: core
-            .model
-            .features
-            .devices
-            .iter()
-            .map(|d| d.name.clone())
-            .collect(),
-        last: core.last.as_ref().map(EstimateMsg::from),
+    let devices = core
+        .model
+        .features
+        .devices
+        .iter()
+        .map(|d| d.name.clone())
+        .collect();
+    let last = core.last.as_ref().map(EstimateMsg::from);
+    let durable_seq = core.durable.load(Ordering::Acquire);
+    match &core.v2 {
+        None => GatewayOut::Opened {
+            stream_id: core.id.to_string(),
+            subject_id: core.subject_id,
+            model_version: core.model_version,
+            resumed,
+            next_seq: core.next_seq,
+            durable_seq,
+            devices,
+            last,
+        },
+        Some(v2) => GatewayOut::OpenedV2(Box::new(OpenedV2 {
+            stream_id: core.id.to_string(),
+            subject_id: core.subject_id,
+            model_version: core.model_version,
+            resumed,
+            next_seq: core.next_seq,
+            durable_seq,
+            devices,
+            last,
+            protocol: 2,
+            rate_hz: v2.params.rate_hz,
+            quaternion_order: v2.params.quaternion_order,
+            time_unit: v2.params.time_unit,
+            ignored_devices: v2.ignored_devices(),
+            calibrated: v2.calibrated(),
+        })),
     }
+}
+
+fn protocol_of(core: &StreamCore) -> u32 {
+    if core.v2.is_some() { 2 } else { 1 }
 }
 
 /// Opens a new stream for a subject with its active model.
@@ -141,9 +248,13 @@ pub async fn open(
     state: &AppState,
     info: &TokenInfo,
     generation: u64,
-    subject_id: i64,
-    params: OpenParams,
+    req: OpenRequest,
 ) -> Result<Attached, StreamError> {
+    let OpenRequest {
+        subject_id,
+        mut params,
+        v2,
+    } = req;
     // The permission first: a gateway token must not learn which subjects exist.
     if !may_stream(info, subject_id) {
         return Err(StreamError::Forbidden(format!(
@@ -191,6 +302,20 @@ pub async fn open(
         .await
         .map_err(model_error)?;
     let tracker = tracker_for(&model, &params, None)?;
+    let v2 = match v2 {
+        None => None,
+        Some(req) => {
+            let p = gateway_v2::resolve(state, subject_id, version, &model, req).await?;
+            let cal = match p.calibration_id {
+                Some(c) => Some(gateway_v2::stored_calibration(state, subject_id, c).await?),
+                None => None,
+            };
+            let start = (params.initial_position, params.initial_heading);
+            let s = V2Stream::new(p.clone(), &model, cal.as_ref(), start, None)?;
+            params.v2 = Some(p);
+            Some(Box::new(s))
+        }
+    };
     let id = super::new_stream_id();
     let initial = serde_json::to_string(&params).map_err(internal)?;
     let num = state
@@ -210,12 +335,15 @@ pub async fn open(
         owner: generation,
         durable: Arc::new(AtomicI64::new(-1)),
         clock: None,
+        v2,
     };
     let msg = opened(&core, false);
+    let protocol = protocol_of(&core);
     Ok(Attached {
         stream: state.hub.insert_stream(core),
         generation,
         opened: msg,
+        protocol,
     })
 }
 
@@ -237,12 +365,16 @@ pub async fn resume(
             core.owner = generation;
             // A new connection has its own path and buffers: lateness starts afresh.
             core.clock = None;
-            opened(&core, true)
+            if let Some(v2) = core.v2.as_deref_mut() {
+                v2.on_resume();
+            }
+            (opened(&core, true), protocol_of(&core))
         };
         return Ok(Attached {
             stream: s,
             generation,
-            opened: msg,
+            opened: msg.0,
+            protocol: msg.1,
         });
     }
     let row = state
@@ -273,8 +405,12 @@ pub async fn resume(
         None => OpenParams {
             initial_position: None,
             initial_heading: None,
+            v2: None,
         },
     };
+    if let Some(p) = &open.v2 {
+        return resume_v2(state, generation, row, model, open.clone(), p.clone(), last).await;
+    }
     let (tracker, durable_seq) = match (&row.checkpoint, &last) {
         (Some(c), _) => {
             let st: TrackerState = serde_json::from_str(c).map_err(internal)?;
@@ -287,6 +423,7 @@ pub async fn resume(
             let legacy = OpenParams {
                 initial_position: Some([l.x, l.y, l.z]),
                 initial_heading: Some(l.heading),
+                v2: None,
             };
             (tracker_for(&model, &legacy, None)?, l.seq)
         }
@@ -306,12 +443,86 @@ pub async fn resume(
         owner: generation,
         durable: Arc::new(AtomicI64::new(durable_seq)),
         clock: None,
+        v2: None,
     };
     let msg = opened(&core, true);
     Ok(Attached {
         stream: state.hub.insert_stream(core),
         generation,
         opened: msg,
+        protocol: 1,
+    })
+}
+
+/// Resumes a protocol-2 stream after a restart of the service. Its aligner, AHRS filters and a
+/// calibration made on the stream were in memory only: the tracker starts afresh at the last
+/// stored position and heading (the posture reference restarts at the next frame), the grid
+/// goes on after the last stored frame, and a stored calibration named at `open` is applied
+/// again (one made on the stream is not: the gateway calibrates again).
+async fn resume_v2(
+    state: &AppState,
+    generation: u64,
+    row: crate::storage::StreamRow,
+    model: Arc<TranslationModel>,
+    open: OpenParams,
+    params: V2Params,
+    last: Option<crate::storage::EstimateRow>,
+) -> Result<Attached, StreamError> {
+    let checkpoint: Option<TrackerState> = match &row.checkpoint {
+        Some(c) => Some(serde_json::from_str(c).map_err(internal)?),
+        None => None,
+    };
+    let durable_seq = if checkpoint.is_some() {
+        row.durable_seq
+    } else {
+        -1
+    };
+    let (start, after) = match &checkpoint {
+        Some(st) => (
+            OpenParams {
+                initial_position: Some(st.position),
+                initial_heading: Some(st.prev_heading),
+                v2: None,
+            },
+            st.prev_t,
+        ),
+        None => (open.clone(), None),
+    };
+    let tracker = tracker_for(&model, &start, None)?;
+    let cal = match params.calibration_id {
+        Some(c) => Some(gateway_v2::stored_calibration(state, row.subject_id, c).await?),
+        None => None,
+    };
+    let v2 = V2Stream::new(
+        params,
+        &model,
+        cal.as_ref(),
+        (start.initial_position, start.initial_heading),
+        after,
+    )?;
+    let core = StreamCore {
+        id: Arc::from(row.id.as_str()),
+        num: row.num,
+        subject_id: row.subject_id,
+        model_version: row.model_version,
+        model,
+        tracker,
+        next_seq: durable_seq + 1,
+        last: last
+            .as_ref()
+            .filter(|l| l.seq == durable_seq)
+            .map(|l| Position::from_row(l, row.model_version)),
+        owner: generation,
+        durable: Arc::new(AtomicI64::new(durable_seq)),
+        clock: None,
+        v2: Some(Box::new(v2)),
+    };
+    let msg = opened(&core, true);
+    Ok(Attached {
+        stream: state.hub.insert_stream(core),
+        generation,
+        opened: msg,
+        protocol: 2,
     })
 }
 
@@ -319,8 +530,8 @@ pub async fn resume(
 pub const REFUSE_OPENS_AFTER_SHED: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// The outcome of one gateway message's samples.
-pub enum Outcome {
-    Stepped(Stepped),
+pub enum Outcome<S = Stepped> {
+    Stepped(S),
     /// Refused whole: none of its samples got a seq.
     Shed {
         samples: usize,
@@ -334,14 +545,69 @@ pub struct Stepped {
     pub errors: Vec<ErrorMsg>,
 }
 
+/// Whether a message goes on (with a place in the writer's queue when it has samples to step)
+/// or is shed.
+enum Admit<'a> {
+    Go(Option<WriterPermit<'a>>),
+    Shed(ShedReason),
+}
+
+/// The checks every message with samples passes first: the connection still owns the stream
+/// (else a conflict), and the message is not shed: while the service is behind (many streams'
+/// messages late), a message whose oldest sample (`oldest`, seconds) arrived more than
+/// `state.shed_after_s` later than the stream's samples usually do; or when the writer's queue
+/// is full. `arrived` is the hub clock when the message was read.
+fn admit<'a>(
+    state: &'a AppState,
+    core: &mut StreamCore,
+    generation: u64,
+    oldest: Option<f64>,
+    arrived: f64,
+) -> Result<Admit<'a>, StreamError> {
+    if core.owner != generation {
+        return Err(StreamError::Conflict(
+            "a newer connection resumed this stream".into(),
+        ));
+    }
+    let late = oldest.is_some_and(|t| core.lateness(arrived, t) > state.shed_after_s);
+    if state.hub.note_message(arrived, late) && late {
+        return Ok(Admit::Shed(ShedReason::Late));
+    }
+    // A place in the writer's queue, unless there is nothing to step (all samples bad).
+    Ok(match oldest {
+        None => Admit::Go(None),
+        Some(_) => match state.hub.reserve() {
+            Some(p) => Admit::Go(Some(p)),
+            None => Admit::Shed(ShedReason::Storage),
+        },
+    })
+}
+
+/// Queues a message's estimates for the writer, with the tracker's state after the last.
+/// Called under the stream's lock: the writer gets each stream's units in seq order.
+fn queue<'p>(
+    permit: Option<WriterPermit<'_>>,
+    core: &StreamCore,
+    positions: impl Iterator<Item = &'p Position>,
+) {
+    let mut positions = positions.peekable();
+    if let (Some(permit), Some(first)) = (permit, positions.peek()) {
+        permit.send(Unit {
+            stream: core.num,
+            subject_id: core.subject_id,
+            first_seq: first.seq,
+            estimates: positions.map(Position::packed).collect(),
+            state: core.tracker.state(),
+            durable: core.durable.clone(),
+        });
+    }
+}
+
 impl Attached {
     /// Steps one message's samples through the tracker (`batch`: they came in a `samples`
-    /// message, so errors name the sample index), unless the message is shed: while the service
-    /// is behind (many streams' messages late), a message whose oldest sample arrived more than
-    /// `state.shed_after_s` later than the stream's samples usually do; or when the writer's
-    /// queue is full. `arrived` is
-    /// the hub clock when the message was read. A newer connection owning the stream is a
-    /// conflict.
+    /// message, so errors name the sample index), unless the message is shed (see [`admit`]).
+    /// `arrived` is the hub clock when the message was read. A newer connection owning the
+    /// stream is a conflict.
     pub fn step(
         &self,
         state: &AppState,
@@ -350,34 +616,18 @@ impl Attached {
         arrived: f64,
     ) -> Result<Outcome, StreamError> {
         let mut core = self.stream.lock().expect("stream lock");
-        if core.owner != self.generation {
-            return Err(StreamError::Conflict(
-                "a newer connection resumed this stream".into(),
-            ));
-        }
         let oldest = samples.iter().find_map(|s| match s {
             SampleItem::Ok(s) if s.t.is_finite() => Some(s.t),
             _ => None,
         });
-        let late = oldest.is_some_and(|t| core.lateness(arrived, t) > state.shed_after_s);
-        if state.hub.note_message(arrived, late) && late {
-            return Ok(Outcome::Shed {
-                samples: samples.len(),
-                reason: ShedReason::Late,
-            });
-        }
-        // A place in the writer's queue, unless there is nothing to step (all samples bad).
-        let permit = match oldest {
-            None => None,
-            Some(_) => match state.hub.reserve() {
-                Some(p) => Some(p),
-                None => {
-                    return Ok(Outcome::Shed {
-                        samples: samples.len(),
-                        reason: ShedReason::Storage,
-                    });
-                }
-            },
+        let permit = match admit(state, &mut core, self.generation, oldest, arrived)? {
+            Admit::Go(p) => p,
+            Admit::Shed(reason) => {
+                return Ok(Outcome::Shed {
+                    samples: samples.len(),
+                    reason,
+                });
+            }
         };
         let mut positions = Vec::with_capacity(samples.len());
         let mut errors = Vec::new();
@@ -409,18 +659,54 @@ impl Attached {
                 }),
             }
         }
-        // Queued under the stream's lock: the writer gets each stream's units in seq order.
-        if let (Some(permit), Some(first)) = (permit, positions.first()) {
-            permit.send(Unit {
-                stream: core.num,
-                subject_id: core.subject_id,
-                first_seq: first.seq,
-                estimates: positions.iter().map(Position::packed).collect(),
-                state: core.tracker.state(),
-                durable: core.durable.clone(),
-            });
-        }
+        queue(permit, &core, positions.iter());
         Ok(Outcome::Stepped(Stepped { positions, errors }))
+    }
+
+    /// Protocol 2: steps one message's device samples (`batch`: a `device_samples` message),
+    /// unless it is shed as [`Attached::step`]'s messages are; its oldest sample decides.
+    pub fn step_devices(
+        &self,
+        state: &AppState,
+        items: Vec<DeviceItem>,
+        batch: bool,
+        arrived: f64,
+    ) -> Result<Outcome<gateway_v2::Effects>, StreamError> {
+        let mut core = self.stream.lock().expect("stream lock");
+        let per = core
+            .v2
+            .as_ref()
+            .map_or(1.0, |v| v.params.time_unit.per_second());
+        let oldest = items
+            .iter()
+            .filter_map(|i| match i {
+                DeviceItem::Ok(s) if s.t.is_finite() => Some(s.t / per),
+                _ => None,
+            })
+            .reduce(f64::min);
+        let permit = match admit(state, &mut core, self.generation, oldest, arrived)? {
+            Admit::Go(p) => p,
+            Admit::Shed(reason) => {
+                return Ok(Outcome::Shed {
+                    samples: items.len(),
+                    reason,
+                });
+            }
+        };
+        let fx = gateway_v2::step(&mut core, items, batch);
+        queue(permit, &core, fx.positions.iter().map(|(p, _)| p));
+        Ok(Outcome::Stepped(fx))
+    }
+
+    /// Protocol 2: a `calibrate` (see [`gateway_v2::request_calibration`]).
+    pub fn calibrate(&self, standing: IntervalMsg) -> Result<gateway_v2::Effects, StreamError> {
+        let mut core = self.stream.lock().expect("stream lock");
+        if core.owner != self.generation {
+            return Err(StreamError::Conflict(
+                "a newer connection resumed this stream".into(),
+            ));
+        }
+        Ok(gateway_v2::request_calibration(&mut core, standing))
     }
 
     /// The newest durable seq of the stream.

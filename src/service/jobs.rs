@@ -1,6 +1,7 @@
-//! Training jobs: a queue worked by one task, each job trained off the async runtime
+//! Training and track jobs: a queue worked by one task, each job run off the async runtime
 //! (`spawn_blocking`), its progress kept in memory and its state in the database. Jobs left queued
-//! or running by a previous process are queued again at start-up.
+//! or running by a previous process are queued again at start-up. A track job (its request says
+//! `"kind": "track"`, see [`super::tracking`]) tracks a stored session; every other job trains.
 
 use super::error::{ServiceError, ServiceResult};
 use super::idempotency::IdemRequest;
@@ -57,7 +58,8 @@ impl Jobs {
             .cloned()
     }
 
-    fn set_progress(&self, id: i64, fraction: f64, stage: &str) {
+    /// Records the running job's progress (a fraction 0 to 1 and the stage's name).
+    pub(crate) fn set_progress(&self, id: i64, fraction: f64, stage: &str) {
         self.progress
             .lock()
             .expect("progress lock")
@@ -191,11 +193,17 @@ async fn run_one(state: &Arc<AppState>, id: i64) {
     if job.status.is_final() {
         return;
     }
-    tracing::info!(job = id, subject = job.subject_id, "training started");
+    let track = super::tracking::is_track_request(&job.request);
+    let what = if track { "tracking" } else { "training" };
+    tracing::info!(job = id, subject = job.subject_id, "{what} started");
     let started = std::time::Instant::now();
     record(state, id, JobStatus::Running, "loading", None, None).await;
     state.jobs.set_progress(id, 0.0, "loading");
-    let result = train_job(state, id, job.subject_id, &job.request).await;
+    let result = if track {
+        super::tracking::run_job(state, id, job.subject_id, &job.request).await
+    } else {
+        train_job(state, id, job.subject_id, &job.request).await
+    };
     state.jobs.clear(id);
     let (status, label) = match &result {
         Ok(_) => (JobStatus::Done, "done"),
@@ -217,18 +225,18 @@ async fn run_one(state: &Arc<AppState>, id: i64) {
         .observe(started.elapsed().as_secs_f64());
     match result {
         Ok(version) => {
-            tracing::info!(job = id, version, "training done");
+            tracing::info!(job = id, version, "{what} done");
             record(state, id, status, "done", None, Some(version)).await;
         }
         Err(e) => {
             let msg = match &e {
                 ServiceError::Internal(_) | ServiceError::Store(_) => {
-                    tracing::error!(job = id, error = %e, "training failed");
+                    tracing::error!(job = id, error = %e, "{what} failed");
                     "internal error; the cause is in the service log".to_string()
                 }
                 other => other.to_string(),
             };
-            tracing::warn!(job = id, error = %e, "training failed");
+            tracing::warn!(job = id, error = %e, "{what} failed");
             record(state, id, status, "failed", Some(&msg), None).await;
         }
     }

@@ -111,6 +111,8 @@ pub struct StreamCore {
     /// clock), allowed to creep up by [`CLOCK_DRIFT`] so a gateway clock running slow is not
     /// taken for lateness. `None` before the first sample of this attachment.
     pub clock: Option<(f64, f64)>,
+    /// Protocol 2's state (device map, alignment, AHRS, calibration); `None` for protocol 1.
+    pub v2: Option<Box<super::gateway_v2::V2Stream>>,
 }
 
 /// Gateway clock drift the lateness reference follows: 1,000 ppm, ten times a typical crystal's

@@ -3,6 +3,11 @@
 //! `openapi/websocket-messages.schema.json` documents the same messages; a test serialises every
 //! variant here and checks it against that schema, and checks that each message the schema names
 //! parses into these types, so the two cannot drift apart.
+//!
+//! The gateway socket speaks protocol 1 (`sample`/`samples`: one frame of every device, by
+//! position) and protocol 2 (`device_sample`/`device_samples`/`calibrate`: devices by name, each
+//! on its own clock; see `service::gateway_v2`), chosen at `open`. Protocol 1's two sample
+//! messages have the fast parse path below; protocol 2's go through the full parser.
 
 use super::live::Position;
 use crate::core::session::Orientation;
@@ -63,7 +68,8 @@ pub mod close {
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
 pub enum GatewayIn {
-    /// First message: a new stream for a subject.
+    /// First message: a new stream for a subject. The fields after `initial_heading` are
+    /// protocol 2's (named devices, per-device samples); a protocol-1 `open` must leave them out.
     Open {
         subject_id: i64,
         /// Metres; default the origin.
@@ -72,6 +78,24 @@ pub enum GatewayIn {
         /// Radians; default the first sample's heading as it is.
         #[serde(default)]
         initial_heading: Option<f64>,
+        /// 1 (default: one synchronised frame of every device per sample, by position) or 2.
+        #[serde(default)]
+        protocol: Option<u32>,
+        /// Protocol 2: the devices the gateway will send, by name (matched to the model's).
+        #[serde(default)]
+        devices: Option<Vec<DeviceDecl>>,
+        /// Protocol 2: the component order of the quaternions (default `wxyz`).
+        #[serde(default)]
+        quaternion_order: Option<QuaternionOrder>,
+        /// Protocol 2: the unit of the timestamps (default `s`).
+        #[serde(default)]
+        time_unit: Option<TimeUnitName>,
+        /// Protocol 2: the grid rate, Hz (default the rate of the model's training sessions).
+        #[serde(default)]
+        rate_hz: Option<f64>,
+        /// Protocol 2: a stored calibration to apply from the first sample.
+        #[serde(default)]
+        calibration_id: Option<i64>,
     },
     /// First message: continue a stream after a reconnect.
     Resume { stream_id: String },
@@ -82,12 +106,178 @@ pub enum GatewayIn {
     /// End the stream: everything stored, no resume. (A struct variant, so that unknown fields
     /// are refused as in the others.)
     Close {},
+    /// Protocol 2: one device's sample, on its own time.
+    DeviceSample(DeviceSampleMsg),
+    /// Protocol 2: a batch of device samples, in any order of devices; each element is parsed
+    /// on its own.
+    DeviceSamples { samples: Vec<DeviceItem> },
+    /// Protocol 2: calibrate from the interval in which the subject stood still (gateway clock,
+    /// in the stream's time unit; it may lie in the past, within the kept history, or ahead).
+    Calibrate { standing: IntervalMsg },
 }
 
 impl GatewayIn {
     /// The message types a gateway may send (to tell a malformed known message, answered with
     /// an `error`, from an unknown type, which closes the socket).
-    pub const TYPES: [&'static str; 5] = ["open", "resume", "sample", "samples", "close"];
+    pub const TYPES: [&'static str; 8] = [
+        "open",
+        "resume",
+        "sample",
+        "samples",
+        "close",
+        "device_sample",
+        "device_samples",
+        "calibrate",
+    ];
+}
+
+/// A device a protocol-2 gateway declares at `open`: its name (as the model names it), or the
+/// name and the segment it is on (checked against the model's).
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(
+    untagged,
+    expecting = "a device name, or an object {\"name\": ..., \"segment\": ...}"
+)]
+pub enum DeviceDecl {
+    Name(String),
+    Full(DeviceSpec),
+}
+
+/// The object form of [`DeviceDecl`].
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceSpec {
+    pub name: String,
+    #[serde(default)]
+    pub segment: Option<String>,
+}
+
+impl DeviceDecl {
+    pub fn name(&self) -> &str {
+        match self {
+            DeviceDecl::Name(n) => n,
+            DeviceDecl::Full(d) => &d.name,
+        }
+    }
+    pub fn segment(&self) -> Option<&str> {
+        match self {
+            DeviceDecl::Name(_) => None,
+            DeviceDecl::Full(d) => d.segment.as_deref(),
+        }
+    }
+}
+
+/// The order of a protocol-2 stream's quaternion components.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum QuaternionOrder {
+    /// `[w, x, y, z]` (the service's own order, and protocol 1's).
+    #[default]
+    Wxyz,
+    /// `[x, y, z, w]` (ROS, Unity, Android, Eigen's storage order).
+    Xyzw,
+}
+
+impl QuaternionOrder {
+    /// The quaternion as `[w, x, y, z]`.
+    pub fn to_wxyz(self, q: [f64; 4]) -> [f64; 4] {
+        match self {
+            QuaternionOrder::Wxyz => q,
+            QuaternionOrder::Xyzw => [q[3], q[0], q[1], q[2]],
+        }
+    }
+}
+
+/// The unit of a protocol-2 stream's timestamps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum TimeUnitName {
+    #[default]
+    #[serde(rename = "s")]
+    Seconds,
+    #[serde(rename = "ms")]
+    Milliseconds,
+    #[serde(rename = "us")]
+    Microseconds,
+    #[serde(rename = "ns")]
+    Nanoseconds,
+}
+
+impl TimeUnitName {
+    /// The core's unit.
+    pub fn unit(self) -> crate::core::sync::TimeUnit {
+        use crate::core::sync::TimeUnit;
+        match self {
+            TimeUnitName::Seconds => TimeUnit::Seconds,
+            TimeUnitName::Milliseconds => TimeUnit::Milliseconds,
+            TimeUnitName::Microseconds => TimeUnit::Microseconds,
+            TimeUnitName::Nanoseconds => TimeUnit::Nanoseconds,
+        }
+    }
+    /// Units per second: a timestamp in this unit divided by it is seconds (a division, not a
+    /// multiplication by the reciprocal, so that seconds pass through exactly and other units
+    /// are correctly rounded).
+    pub fn per_second(self) -> f64 {
+        match self {
+            TimeUnitName::Seconds => 1.0,
+            TimeUnitName::Milliseconds => 1e3,
+            TimeUnitName::Microseconds => 1e6,
+            TimeUnitName::Nanoseconds => 1e9,
+        }
+    }
+}
+
+/// One device's sample in protocol 2: a quaternion (`q`, in the stream's component order) or a
+/// raw inertial sample (`gyro` rad/s and `accel` m/s^2, optionally `mag` in any unit), never
+/// both; `t` in the stream's time unit, strictly increasing per device.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceSampleMsg {
+    pub device: String,
+    pub t: f64,
+    #[serde(default)]
+    pub q: Option<[f64; 4]>,
+    #[serde(default)]
+    pub gyro: Option<[f64; 3]>,
+    #[serde(default)]
+    pub accel: Option<[f64; 3]>,
+    #[serde(default)]
+    pub mag: Option<[f64; 3]>,
+}
+
+/// One element of a `device_samples` batch: a device sample, or why it is not one.
+#[derive(Clone, Debug, PartialEq)]
+pub enum DeviceItem {
+    Ok(DeviceSampleMsg),
+    Bad { field: String, message: String },
+}
+
+impl<'de> Deserialize<'de> for DeviceItem {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<DeviceItem, D::Error> {
+        let mut v = serde_json::Value::deserialize(d)?;
+        // Batch elements may carry "type": "device_sample" (as single samples do).
+        if let Some(o) = v.as_object_mut()
+            && o.get("type").and_then(|t| t.as_str()) == Some("device_sample")
+        {
+            o.remove("type");
+        }
+        Ok(
+            match serde_path_to_error::deserialize::<_, DeviceSampleMsg>(v) {
+                Ok(s) => DeviceItem::Ok(s),
+                Err(e) => {
+                    let (field, message) = path_and_message(e);
+                    DeviceItem::Bad { field, message }
+                }
+            },
+        )
+    }
+}
+
+/// An interval on the gateway's clock, in the stream's time unit.
+#[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IntervalMsg {
+    pub start: f64,
+    pub end: f64,
 }
 
 /// A gateway's text frame, once parsed.
@@ -222,7 +412,7 @@ fn parse_gateway_full(text: &str) -> Incoming {
         Err(e) => match kind.as_deref() {
             Some(k) if GatewayIn::TYPES.contains(&k) => {
                 let (field, message) = path_and_message(e);
-                let code = if k == "sample" {
+                let code = if k == "sample" || k == "device_sample" {
                     "bad_sample"
                 } else {
                     "bad_message"
@@ -398,6 +588,107 @@ pub enum GatewayOut {
         stream_id: String,
         estimates: i64,
     },
+    /// Protocol 2's `opened`: protocol 1's fields and what the stream was opened with.
+    #[serde(rename = "opened")]
+    OpenedV2(Box<OpenedV2>),
+    /// Protocol 2's answer to device samples: the estimates of the grid frames they completed
+    /// (none when they completed no frame; then nothing is sent).
+    #[serde(rename = "estimates")]
+    DeviceEstimates {
+        estimates: Vec<EstimateV2Msg>,
+        durable_seq: i64,
+    },
+    /// Protocol 2: the result of a calibration pass.
+    Calibration(Box<CalibrationMsg>),
+}
+
+/// Protocol 2's `opened` (see [`GatewayOut::OpenedV2`]).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct OpenedV2 {
+    pub stream_id: String,
+    pub subject_id: i64,
+    pub model_version: i64,
+    pub resumed: bool,
+    pub next_seq: i64,
+    pub durable_seq: i64,
+    /// The model's devices, each of which the gateway declared.
+    pub devices: Vec<String>,
+    pub last: Option<EstimateMsg>,
+    /// Always 2.
+    pub protocol: u32,
+    /// The grid the service resamples the devices onto, Hz.
+    pub rate_hz: f64,
+    pub quaternion_order: QuaternionOrder,
+    pub time_unit: TimeUnitName,
+    /// Declared devices the model does not use: their samples are accepted and dropped.
+    pub ignored_devices: Vec<String>,
+    /// Whether a mounting calibration is applied.
+    pub calibrated: bool,
+}
+
+/// A protocol-2 estimate: protocol 1's fields and whether the orientations were calibrated.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EstimateV2Msg {
+    #[serde(flatten)]
+    pub estimate: EstimateMsg,
+    pub calibrated: bool,
+}
+
+/// Which pass of a calibration a [`CalibrationMsg`] reports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CalibrationStage {
+    /// From the standing interval alone: the mounting, applied while the walk is gathered.
+    Standing,
+    /// From standing and the following walk: the heading fixed and the plausibility checks run.
+    Final,
+}
+
+/// An interval on the gateway's clock, seconds.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SecondsInterval {
+    pub start_s: f64,
+    pub end_s: f64,
+}
+
+/// One device's mounting (`calibrated = sensor * mount`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MountMsg {
+    pub device: String,
+    pub segment: String,
+    /// `[w, x, y, z]`.
+    pub mount: [f64; 4],
+}
+
+/// A finding of a calibration's checks.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FindingMsg {
+    pub kind: String,
+    /// `warning` (applied anyway) or `error` (a refusal: the calibration is not applied).
+    pub severity: String,
+    pub devices: Vec<String>,
+    pub message: String,
+}
+
+/// The result of a calibration pass.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CalibrationMsg {
+    pub stage: CalibrationStage,
+    /// Whether this pass's mounting is now applied.
+    pub applied: bool,
+    /// Whether the stream applies a mounting after this message (this one, or the one it kept).
+    pub calibrated: bool,
+    pub standing: SecondsInterval,
+    /// The walk of the final pass.
+    pub walk: Option<SecondsInterval>,
+    /// Empty when the pass failed.
+    pub devices: Vec<MountMsg>,
+    pub heading_rad: Option<f64>,
+    pub findings: Vec<FindingMsg>,
+    /// Why no calibration could be computed (then `findings` is empty).
+    pub error: Option<String>,
+    /// What happened, in words.
+    pub message: String,
 }
 
 /// Why samples were shed.
@@ -434,7 +725,9 @@ impl ShedReason {
 /// A malformed sample or message; the stream goes on.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ErrorMsg {
-    /// `bad_sample`, `bad_message`.
+    /// `bad_sample`, `bad_message`; protocol 2 also `bad_time_unit` (the timestamps' intervals
+    /// contradict the declared unit: the stream is closed) and `buffer_full` (a device's
+    /// samples waited for the others beyond the buffer's cap: dropped).
     pub code: &'static str,
     pub message: String,
     /// The offending field (`t`, `orientations[3]`, `subjects`), empty when there is none.
@@ -504,9 +797,51 @@ mod tests {
             GatewayIn::Open {
                 subject_id: 3,
                 initial_position: None,
-                initial_heading: Some(0.5)
+                initial_heading: Some(0.5),
+                protocol: None,
+                devices: None,
+                quaternion_order: None,
+                time_unit: None,
+                rate_hz: None,
+                calibration_id: None,
             }
         );
+        let m: GatewayIn = serde_json::from_str(
+            r#"{"type":"open","subject_id":3,"protocol":2,"devices":["pelvis",{"name":"lfemur","segment":"lfemur"}],"quaternion_order":"xyzw","time_unit":"us"}"#,
+        )
+        .unwrap();
+        let GatewayIn::Open {
+            devices: Some(d),
+            quaternion_order: Some(QuaternionOrder::Xyzw),
+            time_unit: Some(TimeUnitName::Microseconds),
+            ..
+        } = m
+        else {
+            panic!("{m:?}")
+        };
+        assert_eq!(d[0].name(), "pelvis");
+        assert_eq!(d[1].segment(), Some("lfemur"));
+        assert_eq!(
+            QuaternionOrder::Xyzw.to_wxyz([1.0, 2.0, 3.0, 4.0]),
+            [4.0, 1.0, 2.0, 3.0]
+        );
+        let m: GatewayIn = serde_json::from_str(
+            r#"{"type":"device_samples","samples":[{"device":"a","t":1,"q":[1,0,0,0]},{"type":"device_sample","device":"b","t":2,"gyro":[0,0,0],"accel":[0,0,9.8]},{"device":"c","t":"x"}]}"#,
+        )
+        .unwrap();
+        let GatewayIn::DeviceSamples { samples } = m else {
+            panic!()
+        };
+        assert!(matches!(&samples[0], DeviceItem::Ok(s) if s.q.is_some()));
+        assert!(matches!(&samples[1], DeviceItem::Ok(s) if s.gyro.is_some()));
+        assert!(matches!(&samples[2], DeviceItem::Bad { field, .. } if field == "t"));
+        assert!(matches!(
+            parse_gateway(r#"{"type":"device_sample","device":"a","t":1,"quat":[1,0,0,0]}"#),
+            Incoming::Bad(ErrorMsg {
+                code: "bad_sample",
+                ..
+            })
+        ));
         let m: GatewayIn = serde_json::from_str(
             r#"{"type":"sample","t":1.5,"orientations":[{"quat":[1,0,0,0]}]}"#,
         )
@@ -564,6 +899,11 @@ mod tests {
             r#"{"type":"nope"}"#.to_string(),
             r#"not json"#.to_string(),
             r#"{"type":"sample","t":1e999,"orientations":[]}"#.to_string(),
+            // Protocol 2's messages are the full parser's.
+            r#"{"type":"device_sample","device":"a","t":1,"q":[1,0,0,0]}"#.to_string(),
+            r#"{"type":"device_samples","samples":[{"device":"a","t":1,"gyro":[0,0,0],"accel":[0,0,9.8]}]}"#.to_string(),
+            r#"{"type":"calibrate","standing":{"start":0,"end":2}}"#.to_string(),
+            r#"{"type":"samples","samples":[{"device":"a","t":1,"q":[1,0,0,0]}]}"#.to_string(),
         ];
         for t in &texts {
             let fast = parse_gateway(t);

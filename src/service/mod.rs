@@ -1,9 +1,12 @@
 //! The service's application layer, between the HTTP routes and storage: shared state, access
 //! tokens, the training queue, live tracking, uploads and evaluations.
 
+pub mod align;
 pub mod analysis;
+pub mod calibrations;
 pub mod error;
 pub mod gateway;
+pub mod gateway_v2;
 pub mod idempotency;
 pub mod ingest;
 pub mod jobs;
@@ -12,6 +15,7 @@ pub mod live;
 pub mod messages;
 pub mod metrics;
 pub mod recording;
+pub mod tracking;
 
 use crate::core::model::TranslationModel;
 use crate::storage::{IdemClaim, Role, Store, sha256_hex};

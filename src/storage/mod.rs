@@ -35,6 +35,10 @@ pub use estimates::{
     BlockCutter, BlockWrite, CheckpointRow, EstimateRow, MAX_BLOCK, MAX_BLOCK_SPAN_S, Packed,
     RECORD, StreamRow, decode as decode_block, encode as encode_block,
 };
+mod tracks;
+pub use tracks::{NewTrack, TrackRow};
+mod calibrations;
+pub use calibrations::{CalibrationRow, NewCalibration};
 
 fn not_found(what: &'static str, id: impl ToString) -> StoreError {
     StoreError::NotFound {

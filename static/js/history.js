@@ -1,10 +1,12 @@
 // History and replay (#/history): a subject's stored estimates over a sample-time range, drawn on
 // the same floor plan as the live view and replayed with a time slider, play/pause and speed, the
-// view following the marker.
+// view following the marker. The same floor plan shows a track result of a stored session (the
+// tracks panel below it, tracks.js), replayed alike.
 
 import { api } from './api.js';
 import { probe } from './probe.js';
 import { FloorView } from './floor.js';
+import { initTracks, refreshTracks } from './tracks.js';
 import { el, num, duration, subjectColour, say } from './util.js';
 import {
   loadSubjects,
@@ -22,7 +24,8 @@ let active = false;
 let view;
 const $ = {};
 
-let track = null; // {xs, ys, hs, ts, T, streams, points, subjectId, total}
+// {points, tl, drawIndex, subjectId, total, source: 'history' | 'track', jobId, extent}
+let track = null;
 let replayT = 0; // replay time, seconds from the start of the loaded track
 let playing = false;
 let lastTick = 0;
@@ -139,9 +142,13 @@ function updateReadout() {
   }
   const s = stateAt(replayT);
   const end = track.tl.T[track.tl.T.length - 1];
+  const where =
+    track.source === 'track'
+      ? `track of job #${track.jobId}, frame ${s.point.seq}`
+      : `stream ${s.point.stream_id.slice(0, 8)}…, seq ${s.point.seq}`;
   $.time.textContent =
     `t = ${num(s.t, 2)} s · x ${num(s.x, 2)} m, y ${num(s.y, 2)} m · ` +
-    `replay ${duration(replayT)} / ${duration(end)} · stream ${s.point.stream_id.slice(0, 8)}…, seq ${s.point.seq}`;
+    `replay ${duration(replayT)} / ${duration(end)} · ${where}`;
   if (document.activeElement !== $.slider) $.slider.value = String(replayT);
 }
 
@@ -174,6 +181,9 @@ function publish() {
   const s = track.points.length ? stateAt(replayT) : null;
   probe.history = {
     subjectId: track.subjectId,
+    source: track.source,
+    jobId: track.jobId || null,
+    extent: track.extent,
     points: track.points.length,
     total: track.total,
     replayT,
@@ -195,6 +205,36 @@ function setPlaying(on) {
   }
 }
 
+/** Puts `points` ({t, x, y, heading, stream_id, seq}) on the floor plan for replay. */
+function install(points, meta) {
+  const tl = timeline(points);
+  // Index of each point in the NaN-broken drawing arrays.
+  const drawIndex = new Int32Array(points.length);
+  let k = 0;
+  let minX = Infinity;
+  let maxX = -Infinity;
+  let minY = Infinity;
+  let maxY = -Infinity;
+  for (let i = 0; i < points.length; i++) {
+    if (i > 0 && points[i].stream_id !== points[i - 1].stream_id) k++;
+    drawIndex[i] = k++;
+    minX = Math.min(minX, points[i].x);
+    maxX = Math.max(maxX, points[i].x);
+    minY = Math.min(minY, points[i].y);
+    maxY = Math.max(maxY, points[i].y);
+  }
+  const extent = points.length ? Math.hypot(maxX - minX, maxY - minY) : 0;
+  track = { points, tl, drawIndex, extent, ...meta };
+  replayT = 0;
+  publish();
+  const end = points.length ? tl.T[tl.T.length - 1] : 0;
+  $.slider.max = String(end);
+  $.slider.value = '0';
+  $.slider.disabled = points.length < 2;
+  $.play.disabled = points.length < 2;
+  if (points.length) view.fit(minX, maxX, minY, maxY, { minSpan: 4 });
+}
+
 async function load() {
   const id = Number($.subject.value);
   if (!id) return;
@@ -209,35 +249,9 @@ async function load() {
   try {
     const res = await api(`/subjects/${id}/track`, { query });
     const points = res.points || [];
-    const tl = timeline(points);
-    // Index of each point in the NaN-broken drawing arrays.
-    const drawIndex = new Int32Array(points.length);
-    let k = 0;
-    for (let i = 0; i < points.length; i++) {
-      if (i > 0 && points[i].stream_id !== points[i - 1].stream_id) k++;
-      drawIndex[i] = k++;
-    }
-    track = { subjectId: id, points, tl, drawIndex, total: res.total };
-    publish();
+    install(points, { subjectId: id, total: res.total, source: 'history' });
     fillStreams(points);
-    replayT = 0;
-    const end = points.length ? tl.T[tl.T.length - 1] : 0;
-    $.slider.max = String(end);
-    $.slider.value = '0';
-    $.slider.disabled = points.length < 2;
-    $.play.disabled = points.length < 2;
     if (points.length) {
-      let minX = Infinity;
-      let maxX = -Infinity;
-      let minY = Infinity;
-      let maxY = -Infinity;
-      for (const p of points) {
-        minX = Math.min(minX, p.x);
-        maxX = Math.max(maxX, p.x);
-        minY = Math.min(minY, p.y);
-        maxY = Math.max(maxY, p.y);
-      }
-      view.fit(minX, maxX, minY, maxY, { minSpan: 4 });
       const streams = new Set(points.map((p) => p.stream_id)).size;
       say(
         $.info,
@@ -257,6 +271,30 @@ async function load() {
     $.load.disabled = false;
     requestDraw();
   }
+}
+
+/** A track result of a stored session (its JSON), evenly thinned to MAX_POINTS for drawing. */
+function showTrackResult(result, data) {
+  setPlaying(false);
+  say($.error, '');
+  const all = (data && data.points) || [];
+  const n = all.length;
+  const keep = Math.min(n, MAX_POINTS);
+  const points = [];
+  for (let j = 0; j < keep; j++) {
+    const i = keep === 1 ? 0 : Math.round((j * (n - 1)) / (keep - 1));
+    const p = all[i];
+    points.push({ t: p.t, x: p.x, y: p.y, heading: p.heading, stream_id: `job-${result.job_id}`, seq: i });
+  }
+  install(points, { subjectId: result.subject_id, total: n, source: 'track', jobId: result.job_id });
+  say(
+    $.info,
+    `Track of ${result.session_name} (job #${result.job_id}, model v${result.model_version}): ` +
+      `${n} frames${n > points.length ? ` (${points.length} drawn)` : ''} · ${num(result.path_length_m, 2)} m ` +
+      `in ${duration(result.duration_s)} · ${result.gaps} gap${result.gaps === 1 ? '' : 's'}`,
+  );
+  $.canvas.scrollIntoView({ block: 'nearest' });
+  requestDraw();
 }
 
 function fillStreams(points) {
@@ -309,6 +347,7 @@ function init() {
   $.subject.addEventListener('change', () => {
     $.stream.replaceChildren(el('option', { value: '' }, 'all streams'));
     load();
+    refreshTracks(Number($.subject.value));
   });
   $.stream.addEventListener('change', load);
   $.play.addEventListener('click', () => setPlaying(!playing));
@@ -326,6 +365,7 @@ function init() {
   onSubjects(() => {
     if (active) fillSubjectSelect($.subject, $.subject.value || undefined);
   });
+  initTracks(showTrackResult);
   initialised = true;
 }
 
@@ -341,6 +381,7 @@ export async function enter() {
   }
   fillSubjectSelect($.subject, track ? track.subjectId : undefined);
   if (first && $.subject.value) load();
+  if ($.subject.value) refreshTracks(Number($.subject.value));
 }
 
 export function leave() {

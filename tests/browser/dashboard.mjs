@@ -16,6 +16,11 @@
 //   c. #/evaluations/EVALUATION_ID: one table row per session, the error plot has
 //      2 series with points, the trajectory plot 3                                 evaluation.png
 //   f. the history page loads the subject's track and replays it (marker moves)  history.png
+//   h. a stored session without positions (one of the subject's, positions stripped, uploaded
+//      as JSON) tracked from the history page: the job finishes, its path is drawn on the
+//      floor plan (as many frames as GET /jobs/{id}/track gives, the same extent), the result
+//      is listed, a CSV download works and GeoJSON without an origin shows the server's error
+//                                                                                  track.png
 //   g. models: a training job from the page finishes, another version activated  models.png
 //   d. an invalid session upload shows the server's own error message            upload-error.png
 //   e. no request of the page leaves BASE_URL's origin
@@ -228,6 +233,26 @@ async function main(state) {
   await page.waitForTimeout(300);
   await page.screenshot({ path: shot('evaluation.png'), fullPage: true });
 
+  // h (setup). A session without ground truth: one of the subject's with its positions stripped.
+  const storedSessions = await apiCall(base, token, `/subjects/${subjectId}/sessions`);
+  const withGt = (storedSessions.body || []).find((x) => x.has_ground_truth);
+  if (!withGt) fail(`subject ${subjectId} has no session with positions to strip`);
+  const bareFrames = await apiCall(base, token, `/subjects/${subjectId}/sessions/${withGt.id}/frames?format=json`);
+  if (bareFrames.status !== 200) fail(`GET .../sessions/${withGt.id}/frames: HTTP ${bareFrames.status}`);
+  const bare = bareFrames.body;
+  bare.name = `${bare.name}-no-positions`;
+  delete bare.initial_heading;
+  for (const f of bare.frames) delete f.position;
+  const upBare = await apiCall(base, token, `/subjects/${subjectId}/sessions`, {
+    method: 'POST',
+    headers: { 'Content-Type': 'application/json' },
+    body: JSON.stringify(bare),
+  });
+  if (upBare.status !== 201 || upBare.body.sessions[0].has_ground_truth) {
+    fail(`uploading the session without positions gave HTTP ${upBare.status} ${JSON.stringify(upBare.body)}`);
+  }
+  const bareId = upBare.body.sessions[0].id;
+
   // f. History and replay: the subject's stored track loads (as many points as GET .../track
   // gives), and playing it at 10x moves the replay marker along it.
   const track = await apiCall(base, token, `/subjects/${subjectId}/track?max_points=5000`);
@@ -258,6 +283,68 @@ async function main(state) {
   }
   await page.screenshot({ path: shot('history.png') });
   const history = { points: loaded.points, total: loaded.total, replay_t: replayed.replayT };
+
+  // h. Track the session without positions from the history page.
+  await waitFor(
+    page,
+    `#track-session has no option for the session without positions (#${bareId})`,
+    (id) => !!document.querySelector(`#track-session option[value="${id}"]`),
+    bareId,
+  );
+  await page.selectOption('#track-session', String(bareId));
+  await page.click('#track-submit');
+  await waitFor(
+    page,
+    'the track job started from the history page did not finish (#track-progress data-status)',
+    () => {
+      const p = document.getElementById('track-progress');
+      if (p.dataset.status === 'failed') return true;
+      return p.dataset.status === 'done';
+    },
+    undefined,
+    60000,
+  );
+  const trackStatus = await page.evaluate(() => document.getElementById('track-progress').dataset.status);
+  if (trackStatus !== 'done') fail(`the track job failed: ${await text(page, '#track-error')}`);
+  const drawn = await waitFor(
+    page,
+    'the track result was not drawn on the history floor plan (window.posetrack.history.source "track")',
+    () => {
+      const h = window.posetrack.history;
+      return h && h.source === 'track' && h.points > 1 ? { ...h } : null;
+    },
+  );
+  const result = await apiCall(base, token, `/jobs/${drawn.jobId}/track?format=json`);
+  if (result.status !== 200) fail(`GET /jobs/${drawn.jobId}/track: HTTP ${result.status} ${JSON.stringify(result.body)}`);
+  const rp = result.body.points;
+  if (drawn.total !== rp.length) fail(`the page drew a track of ${drawn.total} frames, the result has ${rp.length}`);
+  const xs = rp.map((p) => p.x);
+  const ys = rp.map((p) => p.y);
+  const extent = Math.hypot(Math.max(...xs) - Math.min(...xs), Math.max(...ys) - Math.min(...ys));
+  if (!(extent > 0.1) || Math.abs(drawn.extent - extent) > 1e-6) {
+    fail(`the drawn path spans ${drawn.extent} m, the result ${extent} m`);
+  }
+  await waitFor(
+    page,
+    `#track-results has no row for job ${drawn.jobId}`,
+    (id) => !!document.querySelector(`#track-results tr[data-job-id="${id}"]`),
+    drawn.jobId,
+  );
+  const [csvDownload] = await Promise.all([
+    page.waitForEvent('download', { timeout: WAIT_MS }),
+    page.click(`#track-results button.download[data-job-id="${drawn.jobId}"][data-format="csv"]`),
+  ]);
+  if (!csvDownload.suggestedFilename().endsWith('-track.csv')) {
+    fail(`the CSV download is named ${csvDownload.suggestedFilename()}`);
+  }
+  await page.click(`#track-results button.download[data-job-id="${drawn.jobId}"][data-format="geojson"]`);
+  await waitFor(page, '#track-results-error does not show the server\'s "GeoJSON needs ... origin" message', () => {
+    const e = document.getElementById('track-results-error');
+    return e && !e.hidden && e.textContent.includes('GeoJSON needs');
+  });
+  await page.waitForTimeout(300);
+  await page.screenshot({ path: shot('track.png'), fullPage: true });
+  const tracked = { job: drawn.jobId, frames: drawn.total, extent_m: drawn.extent, csv: csvDownload.suggestedFilename() };
 
   // g. Models: the versions table, a training job started from the page with its progress bar,
   // and activating another version.
@@ -366,7 +453,8 @@ async function main(state) {
       plots,
       upload_error: serverMessage,
       history,
-      screenshots: ['signin.png', 'live.png', 'evaluation.png', 'history.png', 'models.png', 'upload-error.png'].map(shot),
+      tracked,
+      screenshots: ['signin.png', 'live.png', 'evaluation.png', 'history.png', 'track.png', 'models.png', 'upload-error.png'].map(shot),
     }),
   );
 }
