@@ -7,8 +7,8 @@ mod demo;
 mod eval;
 mod import;
 mod serve;
-mod train;
 mod track;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
