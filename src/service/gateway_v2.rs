@@ -596,9 +596,10 @@ pub fn step(core: &mut StreamCore, items: Vec<DeviceItem>, batch: bool) -> Effec
     // grouped by device does not fill one device's buffer while the others wait.
     taken.sort_by(|a, b| a.t.total_cmp(&b.t));
     let mut full: HashMap<usize, (usize, Vec<usize>)> = HashMap::new();
+    let model = core.model.clone();
     for s in taken {
         let idx = batch.then_some(s.index);
-        let name = core.model.features.devices[s.device].name.clone();
+        let name = &model.features.devices[s.device].name;
         let v2 = core.v2.as_deref_mut().expect("a protocol-2 stream");
         let input = &mut v2.inputs[s.device];
         if input.skip_upto.is_some_and(|u| s.t <= u) {
@@ -636,7 +637,7 @@ pub fn step(core: &mut StreamCore, items: Vec<DeviceItem>, batch: bool) -> Effec
         input.kind = Some(kind);
         input.last_t = Some(s.t);
         let unit = v2.params.time_unit.unit();
-        let released = match input.probe.push(s.raw_t, (s.t, s.reading), unit, &name) {
+        let released = match input.probe.push(s.raw_t, (s.t, s.reading), unit, name) {
             Probed::Held => continue,
             Probed::Release(r) => r,
             Probed::WrongUnit(why) => {
