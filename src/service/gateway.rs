@@ -428,30 +428,16 @@ pub async fn resume(
             (tracker_for(&model, &legacy, None)?, l.seq)
         }
     };
-    let core = StreamCore {
-        id: Arc::from(row.id.as_str()),
-        num: row.num,
-        subject_id: row.subject_id,
-        model_version: row.model_version,
+    Ok(attach_resumed(
+        state,
+        generation,
+        &row,
         model,
         tracker,
-        next_seq: durable_seq + 1,
-        last: last
-            .as_ref()
-            .filter(|l| l.seq == durable_seq)
-            .map(|l| Position::from_row(l, row.model_version)),
-        owner: generation,
-        durable: Arc::new(AtomicI64::new(durable_seq)),
-        clock: None,
-        v2: None,
-    };
-    let msg = opened(&core, true);
-    Ok(Attached {
-        stream: state.hub.insert_stream(core),
-        generation,
-        opened: msg,
-        protocol: 1,
-    })
+        durable_seq,
+        last,
+        None,
+    ))
 }
 
 /// Resumes a protocol-2 stream after a restart of the service. Its aligner, AHRS filters and a
@@ -500,6 +486,31 @@ async fn resume_v2(
         (start.initial_position, start.initial_heading),
         after,
     )?;
+    Ok(attach_resumed(
+        state,
+        generation,
+        &row,
+        model,
+        tracker,
+        durable_seq,
+        last,
+        Some(Box::new(v2)),
+    ))
+}
+
+/// A resumed stream's core, registered with the hub: what protocol 1 and 2 resumes share.
+#[allow(clippy::too_many_arguments)]
+fn attach_resumed(
+    state: &AppState,
+    generation: u64,
+    row: &crate::storage::StreamRow,
+    model: Arc<TranslationModel>,
+    tracker: Tracker,
+    durable_seq: i64,
+    last: Option<crate::storage::EstimateRow>,
+    v2: Option<Box<V2Stream>>,
+) -> Attached {
+    let protocol = if v2.is_some() { 2 } else { 1 };
     let core = StreamCore {
         id: Arc::from(row.id.as_str()),
         num: row.num,
@@ -515,15 +526,15 @@ async fn resume_v2(
         owner: generation,
         durable: Arc::new(AtomicI64::new(durable_seq)),
         clock: None,
-        v2: Some(Box::new(v2)),
+        v2,
     };
-    let msg = opened(&core, true);
-    Ok(Attached {
+    let opened = opened(&core, true);
+    Attached {
         stream: state.hub.insert_stream(core),
         generation,
-        opened: msg,
-        protocol: 2,
-    })
+        opened,
+        protocol,
+    }
 }
 
 /// How long new streams are refused after a sample was shed.
