@@ -151,6 +151,10 @@ impl<'m> Reference<'m> {
             cluster: None,
             distance: 0.0,
             gap: false,
+            cov: [0.0; 3],
+            sigma_m: 0.0,
+            novelty: 0.0,
+            novel: false,
         };
         if self.started {
             let dt = s.t - self.prev_t;

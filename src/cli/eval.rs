@@ -89,6 +89,7 @@ pub struct EvalArgs {
 impl EvalArgs {
     fn params(&self) -> TrainParams {
         TrainParams {
+            method: crate::core::model::Method::Manifold,
             features: self.features,
             latent_dim: self
                 .latent_dim

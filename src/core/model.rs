@@ -42,10 +42,59 @@ impl ClusterCount {
     }
 }
 
+/// How a model turns posture into translation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// The paper's translation manifold: the nearest cluster's map of the posture change.
+    #[default]
+    Manifold,
+    /// Contact odometry: the pelvis moves by minus the supporting foot's motion relative to it
+    /// (forward kinematics of the leg devices and the segment lengths).
+    Contact,
+    /// Per cluster, a learned blend of contact odometry and the manifold.
+    Hybrid,
+}
+
+impl Method {
+    /// True for the paper's method (the default, left out of a stored model's parameters).
+    pub fn is_manifold(&self) -> bool {
+        *self == Method::Manifold
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Method::Manifold => "manifold",
+            Method::Contact => "contact",
+            Method::Hybrid => "hybrid",
+        })
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "manifold" => Ok(Method::Manifold),
+            "contact" => Ok(Method::Contact),
+            "hybrid" => Ok(Method::Hybrid),
+            _ => Err(format!(
+                "unknown method {s:?}: expected manifold, contact or hybrid"
+            )),
+        }
+    }
+}
+
 /// Training parameters. `Default` is the paper's method (BENCHMARK.md, "Method defaults").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct TrainParams {
+    /// How translation is produced (the paper's manifold by default; left out of the stored
+    /// parameters then, so models trained before the choice existed read back unchanged).
+    #[serde(skip_serializing_if = "Method::is_manifold")]
+    pub method: Method,
     /// Posture encoding.
     pub features: FeatureEncoding,
     /// Latent dimension d (paper: 3).
@@ -78,6 +127,7 @@ pub struct TrainParams {
 impl Default for TrainParams {
     fn default() -> Self {
         TrainParams {
+            method: Method::Manifold,
             features: FeatureEncoding::Euler,
             latent_dim: 3,
             clusters: ClusterCount::Fraction(0.02),

@@ -67,6 +67,19 @@ pub struct Estimate {
     pub distance: f64,
     /// True when the interval ending here was longer than the gap limit and was not integrated.
     pub gap: bool,
+    /// The horizontal position covariance the model's error model gives, `[xx, xy, yy]` in m^2
+    /// (map frame); zeros for a model without an error model. It grows with every integrated
+    /// interval and is held over gaps.
+    pub cov: [f64; 3],
+    /// `sqrt(xx + yy)`: the radial RMS horizontal error the model expects, metres. For a
+    /// Gaussian error the true position is within 1 sigma of the estimate 63 % of the time and
+    /// within 2 sigma 98 % (`1 - exp(-k^2)` in two dimensions with this radial sigma).
+    pub sigma_m: f64,
+    /// How unlike training the posture change is: its distance to the nearest centre over that
+    /// cluster's RMS member distance (0 on the first sample and on gaps).
+    pub novelty: f64,
+    /// `novelty` above the model's threshold (the 99th percentile of training).
+    pub novel: bool,
 }
 
 /// A sample the tracker refuses. The tracker's state is unchanged.
@@ -113,6 +126,10 @@ pub struct TrackerState {
     pub prev_heading: f64,
     /// Posture vector of the previous sample (the model's input dimension).
     pub prev: Vec<f64>,
+    /// The horizontal position covariance `[xx, xy, yy]` (see [`Estimate::cov`]); zeros in a
+    /// checkpoint written before the error model existed.
+    #[serde(default)]
+    pub cov: [f64; 3],
 }
 
 /// A live tracker for one subject.
@@ -141,6 +158,7 @@ pub struct Tracker {
     initial_heading: Option<f64>,
     // State.
     position: [f64; 3],
+    cov: [f64; 3],
     heading_offset: f64,
     started: bool,
     prev_t: f64,
@@ -201,6 +219,7 @@ impl Tracker {
             max_gap_s: config.max_gap_s,
             initial_heading: config.initial_heading,
             position: config.initial_position,
+            cov: [0.0; 3],
             heading_offset: 0.0,
             started: false,
             prev_t: f64::NAN,
@@ -229,6 +248,7 @@ impl Tracker {
             prev_t: self.started.then_some(self.prev_t),
             prev_heading: self.prev_heading,
             prev: self.prev.clone(),
+            cov: self.cov,
         }
     }
 
@@ -242,7 +262,12 @@ impl Tracker {
                 self.dim
             )));
         }
-        let finite = s.position.iter().chain(&s.prev).all(|v| v.is_finite())
+        let finite = s
+            .position
+            .iter()
+            .chain(&s.prev)
+            .chain(&s.cov)
+            .all(|v| v.is_finite())
             && s.heading_offset.is_finite()
             && s.prev_heading.is_finite()
             && s.prev_t.is_none_or(f64::is_finite);
@@ -255,6 +280,7 @@ impl Tracker {
         self.prev_t = s.prev_t.unwrap_or(f64::NAN);
         self.prev_heading = s.prev_heading;
         self.prev.copy_from_slice(&s.prev);
+        self.cov = s.cov;
         Ok(())
     }
 
@@ -334,6 +360,10 @@ impl Tracker {
             cluster: None,
             distance: 0.0,
             gap: false,
+            cov: [0.0; 3],
+            sigma_m: 0.0,
+            novelty: 0.0,
+            novel: false,
         };
         if self.started {
             let dt = s.t - self.prev_t;

@@ -101,6 +101,7 @@ impl TrainRequest {
             ));
         }
         let p = TrainParams {
+            method: d.method,
             features,
             latent_dim: self.latent_dim.unwrap_or(features.default_latent_dim()),
             clusters: match (self.clusters, self.cluster_fraction) {
