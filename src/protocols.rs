@@ -8,8 +8,8 @@
 //! [`crate::field`]'s pipeline ([`LoadOptions::field`]: sync and calibration on, or off).
 
 use crate::core::eval::{EvalError, TrialEvaluation, evaluate_session};
-use crate::core::metrics::{ProtocolSummary, TrialMetrics, summarize};
-use crate::core::model::{FitError, TrainParams, TranslationModel, train};
+use crate::core::metrics::{ProtocolSummary, TrialMetrics, UncertaintyMetrics, summarize};
+use crate::core::model::{FitError, Method, TrainParams, TranslationModel, train};
 use crate::core::sensors::{
     FieldSession, NoisePreset, VirtualSensorSpec, synthesize, synthesize_field,
 };
@@ -291,15 +291,22 @@ pub struct TrialReport {
     pub trial: String,
     pub duration_s: f64,
     pub distance_m: f64,
+    /// The model's estimate (whatever its method; named `manifold` as before methods existed).
     pub manifold: MethodReport,
     pub double_integration: MethodReport,
+    /// The model's uncertainty against its error.
+    pub uncertainty: UncertaintyMetrics,
 }
 
 /// The result of an evaluation run: per trial, then the summary.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Report {
+    /// The model's method.
+    pub method: Method,
     pub trials: Vec<TrialReport>,
     pub summary: ProtocolSummary,
+    /// The uncertainty metrics of all trials' frames together.
+    pub uncertainty: UncertaintyMetrics,
 }
 
 /// Why an evaluation run failed.
@@ -321,7 +328,7 @@ pub enum RunError {
 }
 
 /// Builds a report from evaluated trials.
-pub fn report(evals: &[TrialEvaluation]) -> Report {
+pub fn report(method: Method, evals: &[TrialEvaluation]) -> Report {
     let trials = evals
         .iter()
         .map(|e| TrialReport {
@@ -330,15 +337,19 @@ pub fn report(evals: &[TrialEvaluation]) -> Report {
             distance_m: e.manifold_metrics.distance_m,
             manifold: (&e.manifold_metrics).into(),
             double_integration: (&e.baseline_metrics).into(),
+            uncertainty: e.uncertainty,
         })
         .collect();
     let pairs: Vec<(TrialMetrics, TrialMetrics)> = evals
         .iter()
         .map(|e| (e.manifold_metrics.clone(), e.baseline_metrics.clone()))
         .collect();
+    let u: Vec<UncertaintyMetrics> = evals.iter().map(|e| e.uncertainty).collect();
     Report {
+        method,
         trials,
         summary: summarize(&pairs),
+        uncertainty: UncertaintyMetrics::pooled(&u),
     }
 }
 

@@ -32,7 +32,7 @@ fn protocol_l(features: FeatureEncoding, noise: NoisePreset, pipeline: FieldPipe
     )
     .unwrap()
     .evaluations;
-    let r = report(&evals);
+    let r = report(posetrack::core::model::Method::Manifold, &evals);
     let label = match noise {
         NoisePreset::Field => format!("field {pipeline}"),
         other => other.to_string(),

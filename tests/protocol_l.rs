@@ -23,7 +23,7 @@ fn protocol_l(features: FeatureEncoding) -> posetrack::protocols::Report {
     )
     .unwrap()
     .evaluations;
-    let r = report(&evals);
+    let r = report(posetrack::core::model::Method::Manifold, &evals);
     for t in &r.trials {
         eprintln!(
             "{features}: {:<24} manifold PDE {:6.2} % C {:7.2} m | double integration PDE {:8.2} % C {:8.2} m",

@@ -3,7 +3,7 @@
 use crate::core::eval::TrialEvaluation;
 use crate::core::features::FeatureEncoding;
 use crate::core::kmeans::KMeansAlgorithm;
-use crate::core::model::{ClusterCount, TrainParams};
+use crate::core::model::{ClusterCount, Method, TrainParams};
 use crate::core::sensors::NoisePreset;
 use crate::field::{ClockCorrection, FieldPipeline};
 use crate::protocols::{self, LoadOptions, Protocol, Report, Split};
@@ -27,6 +27,10 @@ pub struct EvalArgs {
     /// Data directory for --protocol.
     #[arg(long, env = "POSETRACK_DATA", default_value = "../shared/data")]
     data: PathBuf,
+    /// How translation is produced: manifold (the paper), contact (contact odometry) or hybrid
+    /// (contact odometry and the manifold, blended per cluster as training learned).
+    #[arg(long, default_value = "manifold")]
+    method: Method,
     /// Posture encoding.
     #[arg(long, default_value = "euler")]
     features: FeatureEncoding,
@@ -89,7 +93,7 @@ pub struct EvalArgs {
 impl EvalArgs {
     fn params(&self) -> TrainParams {
         TrainParams {
-            method: crate::core::model::Method::Manifold,
+            method: self.method,
             features: self.features,
             latent_dim: self
                 .latent_dim
@@ -145,7 +149,7 @@ pub fn run(args: EvalArgs) -> Result<(), Box<dyn std::error::Error>> {
     if let Some(dir) = &args.curves {
         write_curves(dir, &evals)?;
     }
-    let report = protocols::report(&evals);
+    let report = protocols::report(params.method, &evals);
     let mut out = std::io::stdout().lock();
     if args.json {
         writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
@@ -180,10 +184,12 @@ fn table(r: &Report) -> String {
     }
     let m = &r.summary.manifold;
     let b = &r.summary.double_integration;
+    let u = &r.uncertainty;
     let _ = writeln!(s, "\nsummary over {} trials", r.summary.trials);
     let _ = writeln!(
         s,
-        "  manifold:           PDE median {:.2} % max {:.2} %, final error median {:.3} m max {:.3} m, ATE median {:.3} m",
+        "  {:<20}PDE median {:.2} % max {:.2} %, final error median {:.3} m max {:.3} m, ATE median {:.3} m",
+        format!("{}:", r.method),
         m.median_pde_percent,
         m.max_pde_percent,
         m.median_final_error_m,
@@ -198,6 +204,16 @@ fn table(r: &Report) -> String {
         b.median_final_error_m,
         b.max_final_error_m,
         b.median_ate_m
+    );
+    let _ = writeln!(
+        s,
+        "  uncertainty ({}): within 1 sigma {:.1} %, within 2 sigma {:.1} % of {} frames; novelty vs step error r = {:.2}, novel {:.1} % of steps",
+        r.method,
+        100.0 * u.within_1_sigma,
+        100.0 * u.within_2_sigma,
+        u.frames,
+        u.novelty_step_error_correlation,
+        100.0 * u.novel_fraction
     );
     let _ = writeln!(
         s,

@@ -9,6 +9,7 @@ mod import;
 mod serve;
 mod track;
 mod train;
+mod zupt;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -45,6 +46,9 @@ pub enum Command {
     Demo(demo::DemoArgs),
     /// Print the OpenAPI document (`posetrack openapi > openapi/openapi.json`).
     Openapi,
+    /// A foot unit's trajectory from its raw gyroscope and accelerometer (zero-velocity-aided
+    /// inertial navigation): distance walked, final displacement, stance.
+    Zupt(zupt::ZuptArgs),
 }
 
 /// Runs the command line with the process arguments.
@@ -60,6 +64,7 @@ pub fn main() -> ExitCode {
         Command::Token(c) => serve::token(c),
         Command::Openapi => serve::openapi(),
         Command::Demo(a) => demo::run(a),
+        Command::Zupt(a) => zupt::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

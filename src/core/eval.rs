@@ -8,7 +8,10 @@
 
 use super::baseline::{BaselineError, baseline_for_session, initial_velocity};
 use super::features::FeatureError;
-use super::metrics::{MetricsError, TrialMetrics, cumulative_error_curve, trial_metrics};
+use super::metrics::{
+    MetricsError, TrialMetrics, UncertaintyMetrics, cumulative_error_curve, trial_metrics,
+    uncertainty_metrics,
+};
 use super::model::TranslationModel;
 use super::session::{CaptureSession, SessionError};
 use super::tracker::{Sample, TrackError, Tracker, TrackerConfig};
@@ -37,6 +40,14 @@ pub struct TrialEvaluation {
     pub baseline_curve: Vec<f64>,
     /// Intervals the tracker skipped as gaps.
     pub gaps: usize,
+    /// The estimates' radial sigma per frame, metres (zeros for a model without an error model).
+    pub sigma: Vec<f64>,
+    /// The novelty score per frame.
+    pub novelty: Vec<f64>,
+    /// The novel flag per frame.
+    pub novel: Vec<bool>,
+    /// How well the uncertainty matches the error.
+    pub uncertainty: UncertaintyMetrics,
 }
 
 /// Why a session could not be evaluated.
@@ -87,6 +98,10 @@ pub fn evaluate_session(
     )
     .map_err(|source| EvalError::Track { index: 0, source })?;
     let mut manifold = Vec::with_capacity(times.len());
+    let mut sigma = Vec::with_capacity(times.len());
+    let mut novelty = Vec::with_capacity(times.len());
+    let mut novel = Vec::with_capacity(times.len());
+    let mut integrated = Vec::with_capacity(times.len());
     let mut gaps = 0;
     for (index, f) in session.frames.iter().enumerate() {
         let e = tracker
@@ -98,13 +113,22 @@ pub fn evaluate_session(
             .map_err(|source| EvalError::Track { index, source })?;
         gaps += usize::from(e.gap);
         manifold.push(e.position);
+        sigma.push(e.sigma_m);
+        novelty.push(e.novelty);
+        novel.push(e.novel);
+        integrated.push(e.cluster.is_some());
     }
     let v0 = initial_velocity(&times, &truth);
     let double_integration = baseline_for_session(session, truth[0], v0)?;
     let manifold_metrics = trial_metrics(&times, &manifold, &truth)?;
     let baseline_metrics = trial_metrics(&times, &double_integration, &truth)?;
+    let uncertainty = uncertainty_metrics(&manifold, &truth, &sigma, &novelty, &novel, &integrated);
     Ok(TrialEvaluation {
         trial: session.name.clone(),
+        sigma,
+        novelty,
+        novel,
+        uncertainty,
         manifold_curve: cumulative_error_curve(&manifold, &truth),
         baseline_curve: cumulative_error_curve(&double_integration, &truth),
         times,

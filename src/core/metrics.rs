@@ -411,6 +411,101 @@ pub struct ProtocolSummary {
     pub manifold_wins_cumulative_error: usize,
 }
 
+/// How well an estimate's uncertainty matches its error on one trial (or pooled over trials).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UncertaintyMetrics {
+    /// Frames counted: every frame after the first with a positive sigma.
+    pub frames: usize,
+    /// Fraction of those whose horizontal error is within 1 sigma (the radial RMS sigma of
+    /// [`crate::core::tracker::Estimate::sigma_m`]: 63 % for a calibrated Gaussian).
+    pub within_1_sigma: f64,
+    /// Within 2 sigma (98 % for a calibrated Gaussian).
+    pub within_2_sigma: f64,
+    /// Pearson correlation of the novelty score with the step error over the integrated
+    /// intervals (0 when either is constant).
+    pub novelty_step_error_correlation: f64,
+    /// Fraction of the integrated intervals flagged novel.
+    pub novel_fraction: f64,
+    /// Integrated intervals (for pooling the correlation).
+    pub steps: usize,
+    /// Sums for pooling the correlation: n, sum x, sum y, sum xx, sum yy, sum xy, novel count.
+    #[serde(skip)]
+    pub sums: [f64; 7],
+}
+
+/// The [`UncertaintyMetrics`] of a trial: `sigma` per frame, `novelty` and `integrated` (not the
+/// first frame, not a gap) per frame.
+pub fn uncertainty_metrics(
+    est: &[[f64; 3]],
+    truth: &[[f64; 3]],
+    sigma: &[f64],
+    novelty: &[f64],
+    novel: &[bool],
+    integrated: &[bool],
+) -> UncertaintyMetrics {
+    let mut m = UncertaintyMetrics::default();
+    let (mut in1, mut in2) = (0usize, 0usize);
+    for i in 1..est.len() {
+        if sigma[i] > 0.0 {
+            let e = ((est[i][0] - truth[i][0]).powi(2) + (est[i][1] - truth[i][1]).powi(2)).sqrt();
+            m.frames += 1;
+            in1 += usize::from(e <= sigma[i]);
+            in2 += usize::from(e <= 2.0 * sigma[i]);
+        }
+    }
+    let steps = step_errors(est, truth);
+    for i in 1..est.len() {
+        if integrated[i] {
+            let (x, y) = (novelty[i], steps[i - 1]);
+            let s = &mut m.sums;
+            s[0] += 1.0;
+            s[1] += x;
+            s[2] += y;
+            s[3] += x * x;
+            s[4] += y * y;
+            s[5] += x * y;
+            s[6] += f64::from(u8::from(novel[i]));
+        }
+    }
+    m.within_1_sigma = in1 as f64 / m.frames.max(1) as f64;
+    m.within_2_sigma = in2 as f64 / m.frames.max(1) as f64;
+    m.finish_correlation();
+    m
+}
+
+impl UncertaintyMetrics {
+    fn finish_correlation(&mut self) {
+        let [n, sx, sy, sxx, syy, sxy, nov] = self.sums;
+        self.steps = n as usize;
+        let vx = n * sxx - sx * sx;
+        let vy = n * syy - sy * sy;
+        self.novelty_step_error_correlation = if vx > 0.0 && vy > 0.0 {
+            (n * sxy - sx * sy) / (vx.sqrt() * vy.sqrt())
+        } else {
+            0.0
+        };
+        self.novel_fraction = if n > 0.0 { nov / n } else { 0.0 };
+    }
+
+    /// The metrics of all frames and steps of `trials` together.
+    pub fn pooled(trials: &[UncertaintyMetrics]) -> UncertaintyMetrics {
+        let mut m = UncertaintyMetrics::default();
+        let (mut in1, mut in2) = (0.0, 0.0);
+        for t in trials {
+            m.frames += t.frames;
+            in1 += t.within_1_sigma * t.frames as f64;
+            in2 += t.within_2_sigma * t.frames as f64;
+            for (a, b) in m.sums.iter_mut().zip(t.sums) {
+                *a += b;
+            }
+        }
+        m.within_1_sigma = in1 / m.frames.max(1) as f64;
+        m.within_2_sigma = in2 / m.frames.max(1) as f64;
+        m.finish_correlation();
+        m
+    }
+}
+
 /// Median and maximum of the non-NaN values (NaN, NaN when there are none). The median of an even
 /// count is the mean of the two middle values. Sorting uses `total_cmp`, so nothing can panic.
 pub fn median_and_max(values: &[f64]) -> (f64, f64) {

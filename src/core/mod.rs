@@ -8,8 +8,10 @@
 pub mod ahrs;
 pub mod baseline;
 pub mod calibration;
+pub mod contact;
 pub mod eval;
 pub mod features;
+pub mod hybrid;
 pub mod kmeans;
 pub mod lstsq;
 pub mod math;
@@ -23,3 +25,4 @@ pub mod session;
 pub mod skeleton;
 pub mod sync;
 pub mod tracker;
+pub mod zupt;

@@ -255,6 +255,12 @@ pub enum FitError {
     Pca(#[from] PcaError),
     #[error("k-means failed: {0}")]
     KMeans(#[from] KMeansError),
+    /// The fitted model does not pass its own checks (a backstop).
+    #[error("training produced an invalid model: {0}")]
+    Invalid(String),
+    /// Contact odometry (the `contact` and `hybrid` methods) cannot be set up on a session.
+    #[error("training session {index}: {message}")]
+    Contact { index: usize, message: String },
     /// The fit produced a NaN or infinite number (training data whose arithmetic overflows);
     /// no model is returned.
     #[error(
@@ -312,6 +318,10 @@ pub struct TrainingSummary {
     pub training_rmse_m_per_s: [f64; 3],
     /// Training-set mean step error `|dt (v_hat - v)|`, metres.
     pub training_mean_step_error_m: f64,
+    /// Contact odometry's figures (the `contact` and `hybrid` methods): the segment-length fit
+    /// and the training errors of each estimate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub contact: Option<super::hybrid::ContactSummary>,
 }
 
 /// A fitted translation manifold: everything the tracker needs, plus how it was made.
@@ -329,6 +339,13 @@ pub struct TranslationModel {
     pub clusters: Vec<ClusterModel>,
     /// Training summary.
     pub summary: TrainingSummary,
+    /// Contact odometry and the hybrid's blends (the `contact` and `hybrid` methods).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub contact: Option<super::hybrid::ContactModel>,
+    /// The learned error model (uncertainty and novelty); `None` in models trained before it
+    /// existed, whose estimates then carry a zero covariance.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error_model: Option<super::hybrid::ErrorModel>,
 }
 
 /// A model that cannot be used as it stands (after deserialising).
@@ -455,6 +472,76 @@ impl TranslationModel {
         for (i, c) in self.clusters.iter().enumerate() {
             if c.centre.len() != d || c.weights.len() != 3 * p {
                 return bad(format!("cluster {i} has the wrong shape"));
+            }
+        }
+        let k = self.clusters.len();
+        match (self.params.method, &self.contact) {
+            (Method::Manifold, None) => {}
+            (Method::Manifold, Some(_)) => {
+                return bad("a manifold model with a contact part".into());
+            }
+            (_, None) => {
+                return bad(format!(
+                    "a {} model without its contact part",
+                    self.params.method
+                ));
+            }
+            (m, Some(c)) => {
+                let n = self.features.devices.len();
+                if c.spec.devices.iter().any(|&i| i >= n) {
+                    return bad("contact: device index out of range".into());
+                }
+                c.spec
+                    .lengths
+                    .validate()
+                    .map_err(|e| ModelError::Inconsistent(format!("contact: {e}")))?;
+                if !(c.spec.switch_margin_m.is_finite() && c.spec.switch_margin_m >= 0.0) {
+                    return bad("contact: switch_margin_m must be finite and >= 0".into());
+                }
+                let want = if m == Method::Hybrid { k } else { 0 };
+                if c.blend.len() != want {
+                    return bad(format!(
+                        "contact: {} blends for {k} clusters",
+                        c.blend.len()
+                    ));
+                }
+                for (i, b) in c.blend.iter().enumerate() {
+                    if let Some((f, v)) = first_non_finite_in(
+                        &format!("contact.blend[{i}]"),
+                        b.contact.iter().chain(&b.manifold),
+                    ) {
+                        return Err(ModelError::NonFinite { field: f, value: v });
+                    }
+                }
+            }
+        }
+        if let Some(e) = &self.error_model {
+            if e.clusters.len() != k {
+                return bad(format!(
+                    "error model: {} clusters for {k}",
+                    e.clusters.len()
+                ));
+            }
+            for (i, c) in e.clusters.iter().enumerate() {
+                let [xx, xy, yy] = c.velocity_moments;
+                let ok = [xx, xy, yy, c.spread].iter().all(|v| v.is_finite())
+                    && xx >= 0.0
+                    && yy >= 0.0
+                    && xy * xy <= xx * yy * (1.0 + 1e-9)
+                    && c.spread > 0.0
+                    && c.gain.is_finite()
+                    && c.gain > 0.0;
+                if !ok {
+                    return bad(format!(
+                        "error model: cluster {i} needs finite moments forming a covariance and a positive spread"
+                    ));
+                }
+            }
+            if !(e.correlation_gain.is_finite() && e.correlation_gain > 0.0) {
+                return bad("error model: correlation_gain must be finite and > 0".into());
+            }
+            if e.novelty_threshold.is_nan() || e.novelty_threshold < 0.0 {
+                return bad("error model: novelty_threshold must be >= 0".into());
             }
         }
         if let Some((field, value)) = self.first_non_finite() {
@@ -650,12 +737,34 @@ fn latent(
     })
 }
 
-/// [`train`], reporting each stage and the fraction done (0 to 1) to `progress`.
+/// [`train`], reporting each stage and the fraction done (0 to 1) to `progress`: the paper's
+/// fit, then what the method adds and the error model ([`super::hybrid::complete`]).
 pub fn train_with_progress(
     sessions: &[&CaptureSession],
     params: &TrainParams,
     progress: &mut dyn FnMut(Stage, f64),
 ) -> Result<TranslationModel, FitError> {
+    let (mut model, pairs) = fit_manifold(sessions, params, progress)?;
+    progress(Stage::Summary, 0.97);
+    let fold =
+        |s: &[&CaptureSession], p: &TrainParams| fit_manifold(s, p, &mut |_, _| {}).map(|(m, _)| m);
+    super::hybrid::complete(&mut model, sessions, params, &pairs, &fold)?;
+    if let Some((field, value)) = model.first_non_finite() {
+        return Err(FitError::NonFinite { field, value });
+    }
+    model
+        .validate()
+        .map_err(|e| FitError::Invalid(e.to_string()))?;
+    progress(Stage::Summary, 1.0);
+    Ok(model)
+}
+
+/// The paper's fit (sections 3.2.1): the manifold and its maps, and the training pairs.
+fn fit_manifold(
+    sessions: &[&CaptureSession],
+    params: &TrainParams,
+    progress: &mut dyn FnMut(Stage, f64),
+) -> Result<(TranslationModel, TrainingPairs), FitError> {
     let Latent {
         spec,
         dim,
@@ -760,6 +869,7 @@ pub fn train_with_progress(
         kmeans_inertia: km.inertia,
         training_rmse_m_per_s: rmse,
         training_mean_step_error_m: step,
+        contact: None,
     };
     let model = TranslationModel {
         format_version: MODEL_FORMAT_VERSION,
@@ -768,14 +878,15 @@ pub fn train_with_progress(
         pca,
         clusters,
         summary,
+        contact: None,
+        error_model: None,
     };
     // Validated sessions keep every number in range, so this is a backstop: never hand out (or
     // store) a model that the tracker would turn into NaN positions.
     if let Some((field, value)) = model.first_non_finite() {
         return Err(FitError::NonFinite { field, value });
     }
-    progress(Stage::Summary, 1.0);
-    Ok(model)
+    Ok((model, pairs))
 }
 
 #[cfg(test)]

@@ -8,11 +8,14 @@
 //! allocates nothing. A malformed sample is an error that leaves the state untouched, so a stream
 //! can go on.
 
+use super::contact::{ContactSpec, displacement, next_support};
 use super::features::{FeatureEncoding, FeatureSpec};
-use super::math::{EulerPlan, wrap_angle};
-use super::model::TranslationModel;
+use super::hybrid::{Blend, body_velocity};
+use super::math::{EulerPlan, heading_of, wrap_angle};
+use super::model::{Method, TranslationModel};
 use super::nn::{NearestIndex, has_avx2};
 use super::session::Orientation;
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
@@ -130,6 +133,42 @@ pub struct TrackerState {
     /// checkpoint written before the error model existed.
     #[serde(default)]
     pub cov: [f64; 3],
+    /// Contact odometry's state (contact and hybrid models).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub contact: Option<Box<ContactState>>,
+}
+
+/// What contact odometry carries from one sample to the next.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ContactState {
+    /// The previous sample's foot points (pelvis-relative, world-oriented), metres.
+    pub points: [[f64; 3]; 4],
+    /// The previous sample's heading-device yaw in the devices' own frame.
+    pub yaw: f64,
+    /// The supporting point after the previous sample (an index into the four points).
+    pub support: Option<usize>,
+}
+
+/// Contact odometry inside a tracker.
+#[derive(Clone, Debug)]
+struct ContactRt {
+    spec: ContactSpec,
+    /// Per cluster (hybrid).
+    blend: Vec<Blend>,
+    prev: [Vector3<f64>; 4],
+    cur: [Vector3<f64>; 4],
+    prev_yaw: f64,
+    cur_yaw: f64,
+    support: Option<usize>,
+}
+
+/// The error model inside a tracker.
+#[derive(Clone, Debug)]
+struct ErrRt {
+    moments: Vec<[f64; 3]>,
+    spread: Vec<f64>,
+    gain: f64,
+    threshold: f64,
 }
 
 /// A live tracker for one subject.
@@ -154,6 +193,9 @@ pub struct Tracker {
     avx2: bool,
     weights: Vec<f64>,
     index: NearestIndex,
+    method: Method,
+    contact: Option<ContactRt>,
+    err: Option<ErrRt>,
     max_gap_s: f64,
     initial_heading: Option<f64>,
     // State.
@@ -216,6 +258,26 @@ impl Tracker {
             basis: model.pca.basis.clone(),
             weights,
             index: NearestIndex::new(&centres, d),
+            method: model.params.method,
+            contact: model.contact.as_ref().map(|c| ContactRt {
+                spec: c.spec,
+                blend: c.blend.clone(),
+                prev: [Vector3::zeros(); 4],
+                cur: [Vector3::zeros(); 4],
+                prev_yaw: 0.0,
+                cur_yaw: 0.0,
+                support: None,
+            }),
+            err: model.error_model.as_ref().map(|e| ErrRt {
+                moments: e
+                    .clusters
+                    .iter()
+                    .map(|c| c.velocity_moments.map(|m| m * c.gain))
+                    .collect(),
+                spread: e.clusters.iter().map(|c| c.spread).collect(),
+                gain: 1.0,
+                threshold: e.novelty_threshold,
+            }),
             max_gap_s: config.max_gap_s,
             initial_heading: config.initial_heading,
             position: config.initial_position,
@@ -249,6 +311,13 @@ impl Tracker {
             prev_heading: self.prev_heading,
             prev: self.prev.clone(),
             cov: self.cov,
+            contact: self.contact.as_ref().map(|c| {
+                Box::new(ContactState {
+                    points: c.prev.map(|p| [p.x, p.y, p.z]),
+                    yaw: c.prev_yaw,
+                    support: c.support,
+                })
+            }),
         }
     }
 
@@ -273,6 +342,26 @@ impl Tracker {
             && s.prev_t.is_none_or(f64::is_finite);
         if !finite {
             return Err(TrackError::Config("checkpoint: non-finite value".into()));
+        }
+        match (&self.contact, &s.contact) {
+            (Some(_), None) if s.prev_t.is_some() => {
+                return Err(TrackError::Config(
+                    "checkpoint: no contact state for a contact-odometry model".into(),
+                ));
+            }
+            (_, Some(c))
+                if !(c.yaw.is_finite()
+                    && c.points.iter().flatten().all(|v| v.is_finite())
+                    && c.support.is_none_or(|i| i < 4)) =>
+            {
+                return Err(TrackError::Config("checkpoint: bad contact state".into()));
+            }
+            _ => {}
+        }
+        if let (Some(rt), Some(c)) = (&mut self.contact, &s.contact) {
+            rt.prev = c.points.map(|p| Vector3::new(p[0], p[1], p[2]));
+            rt.prev_yaw = c.yaw;
+            rt.support = c.support;
         }
         self.position = s.position;
         self.heading_offset = s.heading_offset;
@@ -353,6 +442,14 @@ impl Tracker {
             };
         }
         let heading = wrap_angle(raw_heading + self.heading_offset);
+        if let Some(c) = &mut self.contact {
+            let q = c.spec.rotations(s.orientations, &self.spec.devices);
+            c.cur = c.spec.points(&q);
+            let hd = self.spec.heading_device;
+            c.cur_yaw = s.orientations[hd]
+                .to_quaternion(&self.spec.devices[hd].euler)
+                .map_or(0.0, |q| heading_of(&q));
+        }
         let mut est = Estimate {
             t: s.t,
             position: self.position,
@@ -360,8 +457,8 @@ impl Tracker {
             cluster: None,
             distance: 0.0,
             gap: false,
-            cov: [0.0; 3],
-            sigma_m: 0.0,
+            cov: self.cov,
+            sigma_m: (self.cov[0] + self.cov[2]).max(0.0).sqrt(),
             novelty: 0.0,
             novel: false,
         };
@@ -369,6 +466,9 @@ impl Tracker {
             let dt = s.t - self.prev_t;
             if dt > self.max_gap_s {
                 est.gap = true;
+                if let Some(c) = &mut self.contact {
+                    c.support = None;
+                }
             } else {
                 // The previous heading's sine and cosine first: they do not depend on this
                 // sample, so the CPU computes them while the projection and the search run.
@@ -379,14 +479,32 @@ impl Tracker {
                 }
                 self.project(1.0 / dt);
                 let (c, d2) = self.index.nearest(&self.phi).expect("a model has clusters");
-                let v = self.predict(c);
+                let v = self.velocity(c, dt);
                 self.position[0] += dt * (cs * v[0] - sn * v[1]);
                 self.position[1] += dt * (sn * v[0] + cs * v[1]);
                 self.position[2] += dt * v[2];
                 est.position = self.position;
                 est.cluster = Some(c as u32);
                 est.distance = d2.sqrt();
+                if let Some(e) = &self.err {
+                    // cov += g dt^2 R S R^T, R the rotation by the interval's heading.
+                    let [xx, xy, yy] = e.moments[c];
+                    let k = e.gain * dt * dt;
+                    let (c2, s2, cssn) = (cs * cs, sn * sn, cs * sn);
+                    self.cov[0] += k * (c2 * xx - 2.0 * cssn * xy + s2 * yy);
+                    self.cov[1] += k * (cssn * (xx - yy) + (c2 - s2) * xy);
+                    self.cov[2] += k * (s2 * xx + 2.0 * cssn * xy + c2 * yy);
+                    est.cov = self.cov;
+                    est.sigma_m = (self.cov[0] + self.cov[2]).max(0.0).sqrt();
+                    est.novelty = est.distance / e.spread[c];
+                    est.novel = est.novelty > e.threshold;
+                }
             }
+        }
+        if let Some(c) = &mut self.contact {
+            c.support = Some(next_support(c.support, &c.cur, c.spec.switch_margin_m));
+            std::mem::swap(&mut c.prev, &mut c.cur);
+            c.prev_yaw = c.cur_yaw;
         }
         std::mem::swap(&mut self.prev, &mut self.cur);
         self.prev_t = s.t;
@@ -581,6 +699,28 @@ impl Tracker {
             }
         }
         self.phi = phi;
+    }
+
+    /// The body-frame velocity of the interval ending at this sample, by the model's method, in
+    /// cluster `c` over `dt`.
+    #[inline]
+    fn velocity(&self, c: usize, dt: f64) -> [f64; 3] {
+        let Some(rt) = &self.contact else {
+            return self.predict(c);
+        };
+        let sup = rt
+            .support
+            .unwrap_or_else(|| next_support(None, &rt.prev, rt.spec.switch_margin_m));
+        let vc = body_velocity(displacement(&rt.prev, &rt.cur, sup), rt.prev_yaw, dt);
+        match self.method {
+            Method::Manifold => self.predict(c),
+            Method::Contact => vc,
+            Method::Hybrid => {
+                let vm = self.predict(c);
+                let b = &rt.blend[c];
+                [0, 1, 2].map(|a| b.contact[a] * vc[a] + b.manifold[a] * vm[a])
+            }
+        }
     }
 
     #[inline]
