@@ -200,12 +200,14 @@ fn intervals(
         let mut prev: Option<([Vector3<f64>; 4], f64)> = None;
         let mut prev_t = f64::NAN;
         for (k, f) in s.frames.iter().enumerate() {
+            let keep = k > 0 && f.t - prev_t <= max_gap_s;
             let cur = contact.map(|c| {
                 let q = c.rotations(&f.orientations, &s.devices);
                 let yaw = f.orientations[hd]
                     .to_quaternion(&s.devices[hd].euler)
                     .map_or(0.0, |q| heading_of(&q));
-                (c.points(&q), yaw)
+                let before = prev.as_ref().filter(|_| keep).map(|p| &p.0);
+                (super::contact::smooth_points(before, c.points(&q)), yaw)
             });
             if k > 0 {
                 let dt = f.t - prev_t;

@@ -444,7 +444,10 @@ impl Tracker {
         let heading = wrap_angle(raw_heading + self.heading_offset);
         if let Some(c) = &mut self.contact {
             let q = c.spec.rotations(s.orientations, &self.spec.devices);
-            c.cur = c.spec.points(&q);
+            let raw = c.spec.points(&q);
+            // Smoothed after the first sample of a run (not across a gap).
+            let keep = self.started && s.t - self.prev_t <= self.max_gap_s;
+            c.cur = super::contact::smooth_points(keep.then_some(&c.prev), raw);
             let hd = self.spec.heading_device;
             c.cur_yaw = s.orientations[hd]
                 .to_quaternion(&self.spec.devices[hd].euler)
