@@ -2,7 +2,9 @@
 //! - training on 100,000 synthetic frames of 7 devices, d = 3, k = 2 % (2,000 clusters);
 //! - the tracker's step with the protocol-L models (48 S16 trials, `mems`, seed 0): the `euler`
 //!   model fed Euler-angle samples and fed quaternion samples (what gateways send), the
-//!   `kinematic` model fed quaternions; and the k = 2,000 model.
+//!   `kinematic` model fed quaternions; the `contact` and `hybrid` methods' models (`euler`
+//!   features, the same training) fed Euler-angle samples, the hybrid's also quaternions; and the
+//!   k = 2,000 model.
 //!
 //! The real data is read from `$POSETRACK_DATA` (default `../shared/data`).
 //!
@@ -16,14 +18,15 @@
 //!     target/release/deps/engine-<hash> --steps euler_quat 23230
 //! ```
 //!
-//! (cases `euler_euler`, `euler_quat`, `kinematic_quat`; the reported `Collected` instructions over
+//! (cases `euler_euler`, `euler_quat`, `kinematic_quat`, `contact_euler`, `hybrid_euler`,
+//! `hybrid_quat`; the reported `Collected` instructions over
 //! N are the instructions per step). The trained models are cached as JSON (bit-exact round trip)
 //! in `target/step-models/` so that the count does not train under valgrind; delete them to retrain.
 
 use criterion::{BatchSize, Criterion, Throughput, criterion_group};
 use posetrack::core::features::FeatureEncoding;
 use posetrack::core::math::EulerConvention;
-use posetrack::core::model::{ClusterCount, TrainParams, TranslationModel, train};
+use posetrack::core::model::{ClusterCount, Method, TrainParams, TranslationModel, train};
 use posetrack::core::rng::Rng;
 use posetrack::core::sensors::{NoisePreset, OrientationForm, VirtualSensorSpec};
 use posetrack::core::session::{
@@ -115,7 +118,9 @@ fn bench_training(c: &mut Criterion) {
     g.finish();
 }
 
-fn protocol_l_model(features: FeatureEncoding) -> TranslationModel {
+/// The protocol-L model of `method` and `features`: trained on the 48 S16 trials with `mems`
+/// noise, seed 0, the paper's defaults otherwise.
+fn protocol_l_model(method: Method, features: FeatureEncoding) -> TranslationModel {
     let split = &Protocol::L.splits(&data_dir())[0];
     let opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
     let sessions: Vec<CaptureSession> = split
@@ -126,9 +131,12 @@ fn protocol_l_model(features: FeatureEncoding) -> TranslationModel {
     let refs: Vec<&CaptureSession> = sessions.iter().collect();
     train(
         &refs,
-        &TrainParams::default()
-            .features(features)
-            .latent_dim(features.default_latent_dim()),
+        &TrainParams {
+            method,
+            ..TrainParams::default()
+                .features(features)
+                .latent_dim(features.default_latent_dim())
+        },
     )
     .unwrap()
 }
@@ -159,24 +167,58 @@ fn bench_steps(c: &mut Criterion, name: &str, model: &TranslationModel, frames: 
     g.finish();
 }
 
-/// The protocol-L cases: (short name for `--steps`, benchmark name, model encoding, sample form).
-const CASES: [(&str, &str, FeatureEncoding, OrientationForm); 3] = [
+/// A protocol-L case: (short name for `--steps`, benchmark name, method, model encoding, sample
+/// form).
+type Case = (
+    &'static str,
+    &'static str,
+    Method,
+    FeatureEncoding,
+    OrientationForm,
+);
+
+/// The protocol-L cases (the manifold's names are those from before the methods existed).
+const CASES: [Case; 6] = [
     (
         "euler_euler",
         "protocol_L_euler_model_euler_samples",
+        Method::Manifold,
         FeatureEncoding::Euler,
         OrientationForm::Euler,
     ),
     (
         "euler_quat",
         "protocol_L_euler_model_quaternion_samples",
+        Method::Manifold,
         FeatureEncoding::Euler,
         OrientationForm::Quat,
     ),
     (
         "kinematic_quat",
         "protocol_L_kinematic_model_quaternion_samples",
+        Method::Manifold,
         FeatureEncoding::Kinematic,
+        OrientationForm::Quat,
+    ),
+    (
+        "contact_euler",
+        "protocol_L_contact_euler_model_euler_samples",
+        Method::Contact,
+        FeatureEncoding::Euler,
+        OrientationForm::Euler,
+    ),
+    (
+        "hybrid_euler",
+        "protocol_L_hybrid_euler_model_euler_samples",
+        Method::Hybrid,
+        FeatureEncoding::Euler,
+        OrientationForm::Euler,
+    ),
+    (
+        "hybrid_quat",
+        "protocol_L_hybrid_euler_model_quaternion_samples",
+        Method::Hybrid,
+        FeatureEncoding::Euler,
         OrientationForm::Quat,
     ),
 ];
@@ -195,12 +237,19 @@ fn walk_frames(form: OrientationForm) -> Vec<Frame> {
 }
 
 fn bench_tracker(c: &mut Criterion) {
-    let mut models: Vec<(FeatureEncoding, TranslationModel)> = Vec::new();
-    for (_, name, features, form) in CASES {
-        if !models.iter().any(|(f, _)| *f == features) {
-            models.push((features, protocol_l_model(features)));
+    let mut models: Vec<(Method, FeatureEncoding, TranslationModel)> = Vec::new();
+    for (_, name, method, features, form) in CASES {
+        if !models
+            .iter()
+            .any(|(m, f, _)| (*m, *f) == (method, features))
+        {
+            models.push((method, features, protocol_l_model(method, features)));
         }
-        let model = &models.iter().find(|(f, _)| *f == features).unwrap().1;
+        let model = &models
+            .iter()
+            .find(|(m, f, _)| (*m, *f) == (method, features))
+            .unwrap()
+            .2;
         bench_steps(c, name, model, &walk_frames(form));
     }
     let big = train(
@@ -216,17 +265,20 @@ fn bench_tracker(c: &mut Criterion) {
 /// pass as in the benchmark), for callgrind. Prints the steps run, a checksum of the answers and
 /// the wall-clock rate.
 fn count_steps(case: &str, n: usize) {
-    let (_, _, features, form) = CASES
+    let (_, _, method, features, form) = CASES
         .iter()
         .copied()
         .find(|c| c.0 == case)
         .unwrap_or_else(|| panic!("unknown case {case:?}"));
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/step-models");
-    let path = dir.join(format!("protocol_L_{features}.json"));
+    let path = match method {
+        Method::Manifold => dir.join(format!("protocol_L_{features}.json")),
+        _ => dir.join(format!("protocol_L_{method}_{features}.json")),
+    };
     let model = match std::fs::read_to_string(&path) {
         Ok(text) => TranslationModel::from_json(&text).expect("cached model"),
         Err(_) => {
-            let m = protocol_l_model(features);
+            let m = protocol_l_model(method, features);
             std::fs::create_dir_all(&dir).expect("model cache directory");
             std::fs::write(&path, m.to_json()).expect("model cache");
             m

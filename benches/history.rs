@@ -87,6 +87,7 @@ async fn main() {
                 heading: 0.1,
                 cluster: Some((i % 67) as u32),
                 gap: false,
+                ..Packed::default()
             })
             .collect();
         blocks.push(BlockWrite {

@@ -318,6 +318,10 @@ fn peer_estimate(seq: i64, t: f64) -> EstimateMsg {
         heading: 0.0,
         cluster: Some(0),
         gap: false,
+        sigma_m: 0.0,
+        cov: [0.0; 3],
+        novelty: 0.0,
+        novel: false,
     }
 }
 

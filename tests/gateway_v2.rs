@@ -100,6 +100,25 @@ fn assert_same(got: &Value, want: &Estimate, what: &str) {
         "{what}"
     );
     assert_eq!(got["gap"].as_bool().unwrap(), want.gap, "{what}");
+    // The uncertainty, as the tracker gave it (within 1e-12; forwarded, so in fact exact).
+    let near = |name: &str, g: &Value, w: f64| {
+        let g = g
+            .as_f64()
+            .unwrap_or_else(|| panic!("{what}: {name} missing: {got}"));
+        assert!((g - w).abs() <= 1e-12, "{what}: {name} {g} vs engine {w}");
+    };
+    near("sigma_m", &got["sigma_m"], want.sigma_m);
+    near("novelty", &got["novelty"], want.novelty);
+    let cov = got["cov"].as_array().expect("cov");
+    assert_eq!(cov.len(), 3, "{what}: {got}");
+    for (c, w) in cov.iter().zip(want.cov) {
+        near("cov", c, w);
+    }
+    assert_eq!(
+        got["novel"].as_bool(),
+        Some(want.novel),
+        "{what}: novel {got}"
+    );
 }
 
 /// Opens a stream; returns the socket and the `opened` message.
@@ -999,6 +1018,16 @@ async fn a_protocol_2_stream_resumes_after_a_reconnect_and_a_restart() {
     assert!(after[0]["cluster"].is_null());
     assert_eq!(after[0]["x"], got[79]["x"]);
     assert_eq!(after[0]["y"], got[79]["y"]);
+    // ... and so does its uncertainty: the stored checkpoint's covariance, held over the
+    // restarted reference (not reset to zero as if the position were known again).
+    assert_eq!(after[0]["cov"], got[79]["cov"]);
+    assert_eq!(after[0]["sigma_m"], got[79]["sigma_m"]);
+    let sigma = |v: &Value| v["sigma_m"].as_f64().unwrap();
+    assert!(sigma(&got[79]) > sigma(&got[40]) && sigma(&got[40]) > 0.0);
+    assert!(
+        sigma(&after[9]) > sigma(&after[0]),
+        "it grows on after the restart"
+    );
     s.stop().await;
 }
 

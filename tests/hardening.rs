@@ -1115,6 +1115,10 @@ fn the_typed_messages_and_the_committed_schema_agree() {
         heading: 0.25,
         cluster: Some(4),
         gap: false,
+        sigma_m: 0.125,
+        cov: [0.01, 0.002, 0.005625],
+        novelty: 2.5,
+        novel: true,
     };
     let pos = Position {
         subject_id: 1,
@@ -1128,6 +1132,10 @@ fn the_typed_messages_and_the_committed_schema_agree() {
         heading: 0.1,
         cluster: None,
         gap: true,
+        sigma_m: 0.0,
+        cov: [0.0; 3],
+        novelty: 0.0,
+        novel: false,
     };
     let to_gateway = [
         GatewayOut::Opened {

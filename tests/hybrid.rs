@@ -3,8 +3,8 @@
 //! must do whatever its accuracy (checkpoints, no allocation per step, the error model).
 //!
 //! Measured at the time of writing (`posetrack eval --protocol L --features euler --noise mems
-//! --seed 0 --method M`): manifold 3.72 / 10.25 % (median / max PDE), contact 0.36 / 1.70 %,
-//! hybrid 0.39 / 1.70 %.
+//! --seed 0 --method M`): manifold 3.72 / 10.25 % (median / max PDE), contact 0.35 / 0.78 %,
+//! hybrid 0.32 / 0.78 %.
 
 mod common;
 
@@ -64,10 +64,8 @@ fn on_protocol_l_the_hybrid_beats_the_paper() {
         );
         wins += usize::from(b.manifold.final_error_m < a.manifold.final_error_m);
     }
-    // The issue asks for 8 of 8; walk_normal_left_45 (contact odometry's worst walk, 0.56 m
-    // against the manifold's 0.34 m) is the one that is not met (see docs/decisions.md).
-    assert!(
-        wins >= 7,
+    assert_eq!(
+        wins, 8,
         "the hybrid beats the manifold on {wins} of 8 walks"
     );
     let hs = &h.summary.manifold;
@@ -79,6 +77,7 @@ fn on_protocol_l_the_hybrid_beats_the_paper() {
         c.summary.manifold.max_pde_percent
     );
     assert!(hs.median_pde_percent <= 0.75, "{hs:?}");
+    assert!(hs.max_pde_percent <= 1.5, "{hs:?}");
     // Contact odometry alone, with the subject's lengths, is within 2 % of the distance on every
     // walk (the paper's method reaches 10 %).
     assert!(c.summary.manifold.max_pde_percent <= 2.0, "{:?}", c.summary);

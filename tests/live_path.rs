@@ -21,6 +21,7 @@ fn packed(t: f64, x: f64) -> Packed {
         heading: 0.25,
         cluster: Some(3),
         gap: false,
+        ..Packed::default()
     }
 }
 
@@ -227,6 +228,154 @@ async fn a_version_1_history_is_converted_to_blocks() {
             .await
             .unwrap();
     assert_eq!(old, None, "the version-1 table is dropped");
+}
+
+/// Blocks written before estimates carried their uncertainty (45-byte records, written here
+/// byte by byte as that version did, not by today's encoder) read back beside new blocks (with
+/// `sigma_m`, `cov`, `novelty`, `novel`) in one history, over HTTP, before and after a restart:
+/// the old with zero uncertainty, the new bit for bit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn blocks_without_uncertainty_read_back_beside_blocks_with_it() {
+    let db = fresh_dir("blocks-layouts").join("posetrack.db");
+    {
+        let store = Store::open(&db).await.unwrap();
+        store.close().await;
+    }
+    let old_n = 30usize;
+    {
+        use sqlx::Connection;
+        let mut c = sqlx::sqlite::SqliteConnection::connect(&format!("sqlite://{}", db.display()))
+            .await
+            .unwrap();
+        for q in [
+            "INSERT INTO subjects (id, name, metadata, created_at, updated_at) VALUES (1, 'S', '{}', 0, 0)",
+            "INSERT INTO streams (id, subject_id, model_version, created_at, num, updated_at) VALUES ('old', 1, 1, 0, 1, 1)",
+        ] {
+            sqlx::query(q).execute(&mut c).await.unwrap();
+        }
+        let mut data = Vec::new();
+        for i in 0..old_n {
+            for v in [i as f64 * 0.1, i as f64, -0.5, 1.0, 0.25] {
+                data.extend_from_slice(&v.to_le_bytes());
+            }
+            let cluster = if i == 0 { u32::MAX } else { (i % 4) as u32 };
+            data.extend_from_slice(&cluster.to_le_bytes());
+            data.push((i == 7) as u8);
+        }
+        assert_eq!(data.len(), old_n * 45);
+        sqlx::query(
+            "INSERT INTO estimate_blocks (stream, first_seq, n, subject_id, t_first, t_last, data) \
+             VALUES (1, 0, ?, 1, 0.0, ?, ?)",
+        )
+        .bind(old_n as i64)
+        .bind((old_n - 1) as f64 * 0.1)
+        .bind(data)
+        .execute(&mut c)
+        .await
+        .unwrap();
+    }
+    // A newer stream with uncertainty, written as the live writer writes (with a checkpoint).
+    let new_est: Vec<Packed> = (0..20)
+        .map(|i| {
+            let f = i as f64;
+            Packed {
+                t: 10.0 + f * 0.1,
+                x: f,
+                y: 2.0,
+                z: 1.0,
+                heading: 0.5,
+                cluster: Some(2),
+                gap: false,
+                cov: [1e-4 * f, -3e-6 * f, 2e-4 * f],
+                sigma_m: (3e-4 * f).sqrt(),
+                novelty: 0.1 * f,
+                novel: i % 5 == 4,
+            }
+        })
+        .collect();
+    {
+        let store = Store::open(&db).await.unwrap();
+        let num = store.insert_stream("new", 1, 1, "{}").await.unwrap();
+        store
+            .insert_estimates(
+                &[BlockWrite {
+                    stream: num,
+                    subject_id: 1,
+                    first_seq: 0,
+                    estimates: new_est.clone(),
+                }],
+                &[posetrack::storage::CheckpointRow {
+                    stream: num,
+                    seq: 19,
+                    state: "{}".into(),
+                }],
+            )
+            .await
+            .unwrap();
+        store.close().await;
+    }
+    let check = |track: &Value| {
+        let pts = track["points"].as_array().unwrap();
+        assert_eq!(pts.len(), old_n + new_est.len(), "{track}");
+        for (i, p) in pts[..old_n].iter().enumerate() {
+            assert_eq!(p["stream_id"], json!("old"));
+            assert_eq!(p["x"].as_f64().unwrap(), i as f64);
+            assert_eq!(p["gap"], json!(i == 7));
+            assert_eq!(
+                p["cluster"],
+                if i == 0 { Value::Null } else { json!(i % 4) }
+            );
+            assert_eq!(p["sigma_m"], json!(0.0), "{p}");
+            assert_eq!(p["cov"], json!([0.0, 0.0, 0.0]), "{p}");
+            assert_eq!(p["novelty"], json!(0.0), "{p}");
+            assert_eq!(p["novel"], json!(false), "{p}");
+        }
+        for (p, e) in pts[old_n..].iter().zip(&new_est) {
+            assert_eq!(p["stream_id"], json!("new"));
+            assert_eq!(p["x"].as_f64().unwrap(), e.x);
+            assert_eq!(
+                p["sigma_m"].as_f64().unwrap().to_bits(),
+                e.sigma_m.to_bits(),
+                "{p}"
+            );
+            assert_eq!(
+                p["novelty"].as_f64().unwrap().to_bits(),
+                e.novelty.to_bits(),
+                "{p}"
+            );
+            for k in 0..3 {
+                assert_eq!(
+                    p["cov"][k].as_f64().unwrap().to_bits(),
+                    e.cov[k].to_bits(),
+                    "{p}"
+                );
+            }
+            assert_eq!(p["novel"], json!(e.novel), "{p}");
+        }
+    };
+    let mut admin = String::new();
+    for _restart in 0..2 {
+        let mut s = TestServer::start_on(db.clone()).await;
+        if admin.is_empty() {
+            admin = s.admin.clone();
+        }
+        let (st, track) = s
+            .get("/api/v1/subjects/1/track?max_points=100000", &admin)
+            .await;
+        assert_eq!(st, 200, "{track}");
+        check(&track);
+        // The latest position (from storage at start-up) is the new stream's last, with its
+        // uncertainty.
+        let (_, pos) = s.get("/api/v1/subjects/1/position", &admin).await;
+        let last = new_est.last().unwrap();
+        assert_eq!(pos["stream_id"], json!("new"), "{pos}");
+        assert_eq!(
+            pos["sigma_m"].as_f64().unwrap().to_bits(),
+            last.sigma_m.to_bits()
+        );
+        assert_eq!(pos["novel"], json!(last.novel));
+        s.stop().await;
+    }
 }
 
 /// While the service is behind, a gateway whose samples arrive ever later is told its samples

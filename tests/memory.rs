@@ -86,6 +86,7 @@ async fn a_track_request_takes_memory_by_max_points_not_by_history() {
             heading: 0.0,
             cluster: Some(1),
             gap: false,
+            ..Packed::default()
         };
         cut.push(i as i64, p);
     }

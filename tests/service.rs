@@ -61,6 +61,30 @@ fn assert_estimate(got: &Value, want: &Estimate, seq: usize) {
         "seq {seq} cluster"
     );
     assert_eq!(got["gap"].as_bool().unwrap(), want.gap);
+    assert_uncertainty(got, want, &format!("seq {seq}"));
+}
+
+/// The uncertainty of an estimate as the service sent or stored it against the engine's: within
+/// 1e-12 (what the service forwards are the tracker's own f64s).
+fn assert_uncertainty(got: &Value, want: &Estimate, what: &str) {
+    let near = |g: &Value, w: f64, name: &str| {
+        let g = g
+            .as_f64()
+            .unwrap_or_else(|| panic!("{what}: {name} missing: {got}"));
+        assert!((g - w).abs() <= 1e-12, "{what}: {name} {g} vs engine {w}");
+    };
+    near(&got["sigma_m"], want.sigma_m, "sigma_m");
+    near(&got["novelty"], want.novelty, "novelty");
+    let cov = got["cov"].as_array().expect("cov is an array");
+    assert_eq!(cov.len(), 3, "{what}: cov {got}");
+    for (k, c) in cov.iter().enumerate() {
+        near(c, want.cov[k], &format!("cov[{k}]"));
+    }
+    assert_eq!(
+        got["novel"].as_bool(),
+        Some(want.novel),
+        "{what}: novel {got}"
+    );
 }
 
 /// Reads estimates from the gateway until `n` have arrived; panics on an error message.
@@ -330,6 +354,19 @@ async fn protocol_a_through_the_service_matches_the_engine() {
         })
         .collect();
     let n = want.len();
+    // The engine's error model: sigma starts at 0 (the known start), never shrinks and has grown
+    // by the end; the posture changes have novelty scores (so the comparisons below are of
+    // non-trivial values).
+    assert_eq!(want[0].sigma_m, 0.0);
+    assert!(want.windows(2).all(|w| w[1].sigma_m >= w[0].sigma_m));
+    assert!(
+        want[n - 1].sigma_m > want[n / 2].sigma_m && want[n / 2].sigma_m > 0.0,
+        "sigma {} at the middle, {} at the end",
+        want[n / 2].sigma_m,
+        want[n - 1].sigma_m
+    );
+    assert!(want.iter().any(|e| e.novelty > 0.0));
+    assert!(want.iter().all(|e| e.cov[0] >= 0.0 && e.cov[2] >= 0.0));
 
     // An operator watches this subject live.
     let mut live = s
@@ -833,6 +870,12 @@ async fn streams_survive_bad_samples_and_a_restart() {
     assert_eq!(st, 200, "{pos}");
     assert_eq!(pos["seq"], json!(11));
     assert_eq!(pos["x"], last["x"]);
+    // The latest position after a restart is the stored block's: its uncertainty is what the
+    // gateway was answered.
+    for k in ["sigma_m", "cov", "novelty", "novel"] {
+        assert_eq!(pos[k], last[k], "{k} after a restart");
+    }
+    assert!(pos["sigma_m"].as_f64().unwrap() > 0.0, "{pos}");
     let mut gw = s2.ws("/api/v1/ws/gateway", &admin).await;
     send(&mut gw, &json!({"type": "resume", "stream_id": stream_id})).await;
     let r = recv(&mut gw).await;
@@ -864,24 +907,287 @@ async fn streams_survive_bad_samples_and_a_restart() {
         .unwrap();
     let model = TranslationModel::from_json(&body).unwrap();
     let mut t = Tracker::new(&model, TrackerConfig::at(&model, [0.0; 3])).unwrap();
-    let mut want = None;
-    for f in trial.frames[..10].iter().chain(&trial.frames[10..13]) {
-        want = Some(
+    let want: Vec<Estimate> = trial.frames[..13]
+        .iter()
+        .map(|f| {
             t.step(&Sample {
                 t: f.t,
                 orientations: &f.orientations,
                 heading: f.heading,
             })
-            .unwrap(),
-        );
-    }
-    assert_estimate(&e, &want.unwrap(), 12);
+            .unwrap()
+        })
+        .collect();
+    assert_estimate(&e, &want[12], 12);
+    // The restored tracker went on from the checkpoint's covariance: sigma grew past the last
+    // answer before the restart.
+    assert!(
+        e["sigma_m"].as_f64().unwrap() > last["sigma_m"].as_f64().unwrap(),
+        "{e} after {last}"
+    );
+    // The history after the restart, from the stored blocks (written before and after it):
+    // every estimate with the engine's uncertainty.
     let (_, track) = s2
         .get(&format!("/api/v1/subjects/{sid}/track"), &admin)
         .await;
     assert_eq!(track["total"], json!(13));
+    for (i, p) in track["points"].as_array().unwrap().iter().enumerate() {
+        assert_estimate(p, &want[i], i);
+    }
     let mut s2 = s2;
     s2.stop().await;
+}
+
+/// Training over HTTP takes `method`: an unknown one is a 400 naming the field; `contact` and
+/// `hybrid` need a device on every lower-body segment and segment lengths in every training
+/// session, else a 422 naming the session and what it lacks (before any job is queued); the
+/// model list and detail show each version's method.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn model_methods_are_chosen_at_training_and_shown_with_each_version() {
+    let mut s = TestServer::start("methods").await;
+    let (_, subj) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
+        .await;
+    let sid = subj["id"].as_i64().unwrap();
+    let files: Vec<_> = ["16_11", "16_13"]
+        .iter()
+        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
+        .collect();
+    let full = upload_bvh(&s, &s.admin, sid, &files).await;
+    // The same trial with the feet left out of the virtual sensors.
+    let form = reqwest::multipart::Form::new()
+        .text("noise", "mems")
+        .text("seed", "0")
+        .text("devices", "pelvis,lfemur,rfemur,ltibia,rtibia")
+        .part(
+            "file",
+            reqwest::multipart::Part::bytes(std::fs::read(&files[0]).unwrap())
+                .file_name("16_11.bvh"),
+        );
+    let (st, v) = s
+        .call(
+            s.req(
+                reqwest::Method::POST,
+                &format!("/api/v1/subjects/{sid}/sessions"),
+                &s.admin,
+            )
+            .multipart(form),
+        )
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let no_feet = v["sessions"][0]["id"].as_i64().unwrap();
+    // And one with every device but no segment lengths and no optical positions (to fit the
+    // lengths from), as JSON; and one without lengths but with positions.
+    let mut bare = load_session(&files[1], &LoadOptions::with_noise(NoisePreset::Mems, 0)).unwrap();
+    assert!(
+        bare.segment_lengths.is_some(),
+        "BVH sessions carry the skeleton's lengths"
+    );
+    bare.segment_lengths = None;
+    let mut optical = bare.clone();
+    optical.name = "16_13 with positions".into();
+    let (st, v) = s
+        .call(
+            s.req(
+                reqwest::Method::POST,
+                &format!("/api/v1/subjects/{sid}/sessions"),
+                &s.admin,
+            )
+            .header("Content-Type", "application/json")
+            .body(posetrack::formats::json::session_to_json(&optical)),
+        )
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let fit_lengths = v["sessions"][0]["id"].as_i64().unwrap();
+    for f in &mut bare.frames {
+        f.position = None;
+    }
+    let (st, v) = s
+        .call(
+            s.req(
+                reqwest::Method::POST,
+                &format!("/api/v1/subjects/{sid}/sessions"),
+                &s.admin,
+            )
+            .header("Content-Type", "application/json")
+            .body(posetrack::formats::json::session_to_json(&bare)),
+        )
+        .await;
+    assert_eq!(st, 201, "{v}");
+    let no_lengths = v["sessions"][0]["id"].as_i64().unwrap();
+    let models = format!("/api/v1/subjects/{sid}/models");
+
+    let (st, e) = s
+        .post(
+            &models,
+            &s.admin,
+            &json!({"session_ids": full, "method": "walking"}),
+        )
+        .await;
+    assert_eq!(st, 400, "{e}");
+    assert_eq!(e["error"]["details"]["field"], json!("method"), "{e}");
+    assert!(
+        e["error"]["message"].as_str().unwrap().contains("walking"),
+        "{e}"
+    );
+
+    for method in ["contact", "hybrid"] {
+        let (st, e) = s
+            .post(
+                &models,
+                &s.admin,
+                &json!({"session_ids": [full[0], no_feet], "method": method}),
+            )
+            .await;
+        assert_eq!(st, 422, "{e}");
+        let d = &e["error"]["details"];
+        assert_eq!(d["field"], json!("session_ids[1]"), "{e}");
+        assert_eq!(d["missing_segments"], json!(["lfoot", "rfoot"]), "{e}");
+        assert_eq!(d["missing_segment_lengths"], json!(false), "{e}");
+        let m = e["error"]["message"].as_str().unwrap();
+        assert!(m.contains(method) && m.contains("lfoot, rfoot"), "{m}");
+    }
+    let (st, e) = s
+        .post(
+            &models,
+            &s.admin,
+            &json!({"session_ids": [no_lengths], "method": "contact"}),
+        )
+        .await;
+    assert_eq!(st, 422, "{e}");
+    assert_eq!(
+        e["error"]["details"]["field"],
+        json!("session_ids[0]"),
+        "{e}"
+    );
+    assert_eq!(e["error"]["details"]["missing_segments"], json!([]), "{e}");
+    assert_eq!(
+        e["error"]["details"]["missing_segment_lengths"],
+        json!(true),
+        "{e}"
+    );
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("optical positions to fit segment lengths"),
+        "{e}"
+    );
+    // The session ids are checked as for any training first.
+    let (st, e) = s
+        .post(
+            &models,
+            &s.admin,
+            &json!({"session_ids": [full[0], 999_999], "method": "hybrid"}),
+        )
+        .await;
+    assert_eq!(st, 404, "{e}");
+    assert_eq!(
+        e["error"]["details"]["field"],
+        json!("session_ids[1]"),
+        "{e}"
+    );
+    // Nothing was queued by the refusals.
+    let (_, listed) = s.get(&models, &s.admin).await;
+    assert_eq!(listed, json!([]));
+    let (_, jobs_none) = s.get("/api/v1/jobs/1", &s.admin).await;
+    assert_eq!(
+        jobs_none["error"]["code"],
+        json!("not_found"),
+        "{jobs_none}"
+    );
+
+    // Without lengths but with optical positions, the engine fits them.
+    let job = train(
+        &s,
+        &s.admin,
+        sid,
+        &json!({"session_ids": [fit_lengths], "method": "contact", "clusters": 5}),
+    )
+    .await;
+    assert_eq!(job["status"], json!("done"), "{job}");
+    // The subject's lengths fill in for the session's, as in training.
+    let (st, v) = s
+        .call(
+            s.req(
+                reqwest::Method::PATCH,
+                &format!("/api/v1/subjects/{sid}"),
+                &s.admin,
+            )
+            .json(&json!({"segment_lengths": {"hip_width": 0.2, "thigh": 0.45, "shank": 0.42, "foot": 0.15}})),
+        )
+        .await;
+    assert_eq!(st, 200, "{v}");
+    let (st, job) = s
+        .post(
+            &models,
+            &s.admin,
+            &json!({"session_ids": [no_lengths], "method": "contact", "clusters": 5}),
+        )
+        .await;
+    assert_eq!(st, 202, "{job}");
+    assert_eq!(
+        job["request"]["params"]["method"],
+        json!("contact"),
+        "{job}"
+    );
+    // What the engine itself refuses is the job's error: every training session needs its
+    // optical positions, whatever the method.
+    let job = common::server::wait_for_job(&s, &s.admin, job["id"].as_i64().unwrap()).await;
+    assert_eq!(job["status"], json!("failed"), "{job}");
+    assert!(
+        job["error"].as_str().unwrap().contains("optical position"),
+        "{job}"
+    );
+
+    let job = train(
+        &s,
+        &s.admin,
+        sid,
+        &json!({"session_ids": full, "method": "hybrid", "clusters": 5}),
+    )
+    .await;
+    assert_eq!(job["status"], json!("done"), "{job}");
+    let job = train(
+        &s,
+        &s.admin,
+        sid,
+        &json!({"session_ids": full, "clusters": 5}),
+    )
+    .await;
+    assert_eq!(job["status"], json!("done"), "{job}");
+    let (_, listed) = s.get(&models, &s.admin).await;
+    let methods: Vec<&str> = listed
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(methods, ["contact", "hybrid", "manifold"], "{listed}");
+    let (_, v2) = s.get(&format!("{models}/2"), &s.admin).await;
+    assert_eq!(v2["method"], json!("hybrid"), "{v2}");
+    assert_eq!(v2["params"]["method"], json!("hybrid"), "{v2}");
+    // The paper's method is left out of the stored parameters (models from before read back
+    // unchanged) and shown as manifold.
+    let (_, v3) = s.get(&format!("{models}/3"), &s.admin).await;
+    assert_eq!(v3["method"], json!("manifold"), "{v3}");
+    assert!(v3["params"].get("method").is_none(), "{v3}");
+    // The downloaded model says so too.
+    let body = s
+        .req(
+            reqwest::Method::GET,
+            &format!("{models}/2/download"),
+            &s.admin,
+        )
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let m = TranslationModel::from_json(&body).unwrap();
+    assert_eq!(m.params.method, posetrack::core::model::Method::Hybrid);
+    s.stop().await;
 }
 
 /// An operator that does not read while a gateway streams fast falls behind; the gateway is
@@ -1120,8 +1426,32 @@ async fn the_committed_openapi_document_is_current() {
 fn the_websocket_schema_rejects_what_it_does_not_describe() {
     use common::schema::check_message;
     let est = json!({"type": "estimate", "seq": 3, "t": 0.1, "x": 1.0, "y": 2.0, "z": 0.9,
-                     "heading": 0.5, "cluster": 7, "gap": false, "durable_seq": 2});
+                     "heading": 0.5, "cluster": 7, "gap": false, "sigma_m": 0.3,
+                     "cov": [0.05, 0.001, 0.04], "novelty": 0.8, "novel": false, "durable_seq": 2});
     assert!(check_message("service_to_gateway", &est).is_ok());
+    // The uncertainty: every field required, cov three numbers, sigma and novelty not negative.
+    for k in ["sigma_m", "cov", "novelty", "novel"] {
+        let mut without = est.clone();
+        without.as_object_mut().unwrap().remove(k);
+        assert!(
+            check_message("service_to_gateway", &without).is_err(),
+            "{k}"
+        );
+    }
+    for (k, v) in [
+        ("cov", json!([0.05, 0.04])),
+        ("cov", json!([0.05, 0.0, 0.04, 0.0])),
+        ("sigma_m", json!(-0.1)),
+        ("novelty", json!(-1)),
+        ("novel", json!(1)),
+    ] {
+        let mut bad = est.clone();
+        bad[k] = v;
+        assert!(
+            check_message("service_to_gateway", &bad).is_err(),
+            "{k}: {bad}"
+        );
+    }
     let mut missing = est.clone();
     missing.as_object_mut().unwrap().remove("gap");
     assert!(check_message("service_to_gateway", &missing).is_err());

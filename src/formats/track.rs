@@ -2,9 +2,12 @@
 //! with) ground truth, and their three written forms: CSV, JSON and GeoJSON (RFC 7946).
 //!
 //! A [`Track`] is plain data: per frame the time `t` (seconds, the session's clock), the position
-//! `x, y, z` in metres, the `heading` in radians, and the tracker's flags (`cluster`: the cluster
+//! `x, y, z` in metres, the `heading` in radians, the tracker's flags (`cluster`: the cluster
 //! chosen for the interval ending at the frame, none on the first frame and on gaps; `gap`: the
-//! interval was longer than the model's gap limit and was not integrated, the position is held).
+//! interval was longer than the model's gap limit and was not integrated, the position is held),
+//! and the estimate's uncertainty (`sigma_m`, the radial RMS horizontal error in metres; `cov`,
+//! the horizontal covariance `[xx, xy, yy]` in m^2; `novelty` and `novel`, how unlike training the
+//! posture change is; all zero for a model without an error model).
 //! [`track_session`] makes one by running [`Tracker`] over every frame of a session, exactly as
 //! evaluation does. Nothing here does I/O but [`write_track_file`].
 //!
@@ -17,41 +20,44 @@
 //! compass bearing (clockwise from north) is `-heading`. Sessions from mocap (virtual sensors)
 //! have no geographic frame; their x and y are the capture volume's.
 //!
-//! # CSV (`posetrack-track v1`)
+//! # CSV (`posetrack-track v2`)
 //!
 //! ```text
-//! # posetrack-track v1
+//! # posetrack-track v2
 //! # name: walk-01
-//! t,x,y,z,heading,cluster,gap
-//! 0,0,0,0,0.25,,0
-//! 0.01,0.0121,-0.0003,0.0001,0.2501,17,0
-//! 1.7,0.0121,-0.0003,0.0001,0.31,,1
+//! t,x,y,z,heading,cluster,gap,sigma_m,cov_xx,cov_xy,cov_yy,novelty,novel
+//! 0,0,0,0,0.25,,0,0,0,0,0,0,0
+//! 0.01,0.0121,-0.0003,0.0001,0.2501,17,0,0.0014,0.000001,0,0.000001,0.4,0
+//! 1.7,0.0121,-0.0003,0.0001,0.31,,1,0.0014,0.000001,0,0.000001,0,0
 //! ```
 //!
 //! The magic line first, then optionally `# name: <text>` (the rest of the line, spaces around it
 //! ignored; a name's control characters are written as spaces, the one thing that does not
 //! round-trip), then exactly this header and one row per frame. `cluster` is empty when there is
-//! none, `gap` is `0` or `1`. Numbers are written in Rust's shortest round-trip form (plain
+//! none, `gap` and `novel` are `0` or `1`. Version 1 (`# posetrack-track v1`, the header without
+//! the last six columns, written before estimates carried their uncertainty) is read too, with
+//! zero uncertainty. Numbers are written in Rust's shortest round-trip form (plain
 //! decimal when the magnitude is zero or in `[1e-6, 1e21)`, scientific otherwise), so a track
 //! read back is the same track, every `f64` bit for bit. Lines end with `\n` (`\r\n` is read).
 //!
 //! # JSON
 //!
 //! ```text
-//! {"format_version": 1, "name": "walk-01", "points": [
-//! {"t":0.0,"x":0.0,"y":0.0,"z":0.0,"heading":0.25,"cluster":null,"gap":false},
+//! {"format_version": 2, "name": "walk-01", "points": [
+//! {"t":0.0,"x":0.0,"y":0.0,"z":0.0,"heading":0.25,"cluster":null,"gap":false,"sigma_m":0.0,"cov":[0.0,0.0,0.0],"novelty":0.0,"novel":false},
 //! ...
 //! ]}
 //! ```
 //!
 //! One point per line; numbers as serde_json writes them (shortest round-trip), read back exactly.
+//! A version-1 document (points without the uncertainty) reads with zero uncertainty, as version 2.
 //!
 //! # GeoJSON
 //!
 //! A `FeatureCollection` with one `Feature`: a `LineString` (a `Point` for a one-frame track) of
 //! `[longitude, latitude, height]` positions in WGS84 degrees and metres, one per frame, and as
 //! properties the name, the frame times (`times`, seconds), the summary, the origin and the local
-//! frame. GeoJSON needs geographic coordinates, so it needs an [`Origin`]: the WGS84 latitude,
+//! frame, and per frame `sigma_m` and `novel` (arrays beside `times`). GeoJSON needs geographic coordinates, so it needs an [`Origin`]: the WGS84 latitude,
 //! longitude and ellipsoidal height of the track's start (its local `(0, 0, 0)`); without one
 //! it is refused ([`TrackFormatError::NeedsOrigin`]).
 //!
@@ -85,14 +91,19 @@ use std::fmt::Write as _;
 use std::path::Path;
 use std::str::FromStr;
 
-/// The version of the track's JSON form written by this build.
-pub const TRACK_FORMAT_VERSION: u32 = 1;
+/// The version of the track's JSON form written by this build (1 is read too).
+pub const TRACK_FORMAT_VERSION: u32 = 2;
 
 /// The first line of a track CSV.
-pub const TRACK_CSV_MAGIC: &str = "# posetrack-track v1";
+pub const TRACK_CSV_MAGIC: &str = "# posetrack-track v2";
 
 /// The header row of a track CSV.
-pub const TRACK_CSV_HEADER: &str = "t,x,y,z,heading,cluster,gap";
+pub const TRACK_CSV_HEADER: &str =
+    "t,x,y,z,heading,cluster,gap,sigma_m,cov_xx,cov_xy,cov_yy,novelty,novel";
+
+/// The first line and header of a version-1 track CSV (read, never written).
+pub const TRACK_CSV_MAGIC_V1: &str = "# posetrack-track v1";
+pub const TRACK_CSV_HEADER_V1: &str = "t,x,y,z,heading,cluster,gap";
 
 /// WGS84 semi-major axis, metres.
 pub const WGS84_A: f64 = 6_378_137.0;
@@ -106,7 +117,7 @@ pub const MAX_ORIGIN_LATITUDE_DEG: f64 = 85.0;
 pub const MAX_ORIGIN_HEIGHT_M: f64 = 100_000.0;
 
 /// One frame of a track.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrackPoint {
     /// Time, seconds (the session's clock).
@@ -125,6 +136,18 @@ pub struct TrackPoint {
     /// The interval ending here was a gap (not integrated; the position is held).
     #[serde(default)]
     pub gap: bool,
+    /// The radial RMS horizontal error the model expects, metres (0 in version 1).
+    #[serde(default)]
+    pub sigma_m: f64,
+    /// The horizontal covariance `[xx, xy, yy]`, m^2.
+    #[serde(default)]
+    pub cov: [f64; 3],
+    /// Distance to the nearest cluster centre over that cluster's RMS member distance.
+    #[serde(default)]
+    pub novelty: f64,
+    /// `novelty` above the model's threshold.
+    #[serde(default)]
+    pub novel: bool,
 }
 
 impl From<&Estimate> for TrackPoint {
@@ -137,6 +160,10 @@ impl From<&Estimate> for TrackPoint {
             heading: e.heading,
             cluster: e.cluster,
             gap: e.gap,
+            sigma_m: e.sigma_m,
+            cov: e.cov,
+            novelty: e.novelty,
+            novel: e.novel,
         }
     }
 }
@@ -201,6 +228,11 @@ impl Track {
                 ("y", p.y),
                 ("z", p.z),
                 ("heading", p.heading),
+                ("sigma_m", p.sigma_m),
+                ("cov[0]", p.cov[0]),
+                ("cov[1]", p.cov[1]),
+                ("cov[2]", p.cov[2]),
+                ("novelty", p.novelty),
             ] {
                 if !v.is_finite() {
                     return Err(invalid(
@@ -413,7 +445,7 @@ fn push_f64(out: &mut String, x: f64) {
 /// The track as CSV (see the module documentation).
 pub fn track_to_csv(track: &Track) -> Result<String, TrackFormatError> {
     track.validate()?;
-    let mut out = String::with_capacity(64 + track.points.len() * 72);
+    let mut out = String::with_capacity(64 + track.points.len() * 120);
     out.push_str(TRACK_CSV_MAGIC);
     out.push('\n');
     let name: String = track
@@ -435,7 +467,12 @@ pub fn track_to_csv(track: &Track) -> Result<String, TrackFormatError> {
         if let Some(c) = p.cluster {
             write!(out, "{c}").expect("writing to a String");
         }
-        out.push_str(if p.gap { ",1\n" } else { ",0\n" });
+        out.push_str(if p.gap { ",1" } else { ",0" });
+        for v in [p.sigma_m, p.cov[0], p.cov[1], p.cov[2], p.novelty] {
+            out.push(',');
+            push_f64(&mut out, v);
+        }
+        out.push_str(if p.novel { ",1\n" } else { ",0\n" });
     }
     Ok(out)
 }
@@ -457,17 +494,18 @@ pub fn track_from_csv(text: &str) -> Result<Track, TrackFormatError> {
         .enumerate()
         .map(|(i, l)| (i + 1, l.strip_suffix('\r').unwrap_or(l)))
         .filter(|(_, l)| !l.trim().is_empty());
-    match lines.next() {
-        Some((_, l)) if l.trim() == TRACK_CSV_MAGIC => {}
+    let expected = match lines.next() {
+        Some((_, l)) if l.trim() == TRACK_CSV_MAGIC => TRACK_CSV_HEADER,
+        Some((_, l)) if l.trim() == TRACK_CSV_MAGIC_V1 => TRACK_CSV_HEADER_V1,
         Some((n, _)) => {
             return Err(csv_err(
                 n,
                 None,
-                format!("the first line must be {TRACK_CSV_MAGIC:?}"),
+                format!("the first line must be {TRACK_CSV_MAGIC:?} (or {TRACK_CSV_MAGIC_V1:?})"),
             ));
         }
         None => return Err(csv_err(1, None, "the text is empty")),
-    }
+    };
     let mut name = String::new();
     let mut header = None;
     for (n, l) in lines.by_ref() {
@@ -493,16 +531,16 @@ pub fn track_from_csv(text: &str) -> Result<Track, TrackFormatError> {
         return Err(csv_err(1, None, "no header row"));
     };
     let cols: Vec<&str> = h.split(',').map(str::trim).collect();
-    if cols.join(",") != TRACK_CSV_HEADER {
+    if cols.join(",") != expected {
         return Err(csv_err(
             hn,
             None,
-            format!("the header must be {TRACK_CSV_HEADER:?}, got {h:?}"),
+            format!("the header must be {expected:?}, got {h:?}"),
         ));
     }
     let mut points = Vec::new();
     for (n, l) in lines {
-        points.push(csv_row(n, l, points.len())?);
+        points.push(csv_row(n, l, points.len(), expected)?);
     }
     let track = Track {
         format_version: TRACK_FORMAT_VERSION,
@@ -513,9 +551,9 @@ pub fn track_from_csv(text: &str) -> Result<Track, TrackFormatError> {
     Ok(track)
 }
 
-fn csv_row(n: usize, l: &str, frame: usize) -> Result<TrackPoint, TrackFormatError> {
+fn csv_row(n: usize, l: &str, frame: usize, header: &str) -> Result<TrackPoint, TrackFormatError> {
     let cells: Vec<&str> = l.split(',').map(str::trim).collect();
-    let names: Vec<&str> = TRACK_CSV_HEADER.split(',').collect();
+    let names: Vec<&str> = header.split(',').collect();
     if cells.len() != names.len() {
         return Err(csv_err(
             n,
@@ -547,17 +585,35 @@ fn csv_row(n: usize, l: &str, frame: usize) -> Result<TrackPoint, TrackFormatErr
             )
         })?),
     };
-    let gap = match cells[6] {
-        "0" => false,
-        "1" => true,
-        g => {
-            return Err(csv_err(
-                n,
-                Some("gap"),
-                format!("frame {frame}: gap: expected 0 or 1, got {g:?}"),
-            ));
-        }
+    let flag = |k: usize| match cells[k] {
+        "0" => Ok(false),
+        "1" => Ok(true),
+        g => Err(csv_err(
+            n,
+            Some(names[k]),
+            format!("frame {frame}: {}: expected 0 or 1, got {g:?}", names[k]),
+        )),
     };
+    let gap = flag(6)?;
+    // Version 2's uncertainty (version 1 has none: zeros).
+    let mut unc = [0.0f64; 5];
+    let mut novel = false;
+    if names.len() > 7 {
+        for (k, v) in unc.iter_mut().enumerate() {
+            *v = cells[7 + k].parse().map_err(|_| {
+                csv_err(
+                    n,
+                    Some(names[7 + k]),
+                    format!(
+                        "frame {frame}: {}: not a number: {:?}",
+                        names[7 + k],
+                        cells[7 + k]
+                    ),
+                )
+            })?;
+        }
+        novel = flag(12)?;
+    }
     Ok(TrackPoint {
         t: nums[0],
         x: nums[1],
@@ -566,6 +622,10 @@ fn csv_row(n: usize, l: &str, frame: usize) -> Result<TrackPoint, TrackFormatErr
         heading: nums[4],
         cluster,
         gap,
+        sigma_m: unc[0],
+        cov: [unc[1], unc[2], unc[3]],
+        novelty: unc[4],
+        novel,
     })
 }
 
@@ -597,12 +657,16 @@ fn json<T: Serialize>(v: &T) -> String {
 /// Reads a track's JSON and validates it. Errors name the field path, line and column.
 pub fn track_from_json(text: &str) -> Result<Track, TrackFormatError> {
     let mut de = serde_json::Deserializer::from_str(text);
-    let track: Track = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+    let mut track: Track = serde_path_to_error::deserialize(&mut de).map_err(|e| {
         let field = e.path().to_string();
         let inner = e.into_inner();
         json_err(if field == "." { "body".into() } else { field }, &inner)
     })?;
     de.end().map_err(|e| json_err("body".into(), &e))?;
+    // Version 1 is version 2 without the uncertainty (read as zeros): read, then held as 2.
+    if track.format_version == 1 {
+        track.format_version = TRACK_FORMAT_VERSION;
+    }
     track.validate()?;
     Ok(track)
 }
@@ -724,11 +788,17 @@ pub fn track_to_geojson(track: &Track, origin: &Origin) -> Result<String, TrackF
     let origin = Origin::new(origin.lat_deg, origin.lon_deg, origin.height_m)?;
     let mut coords = String::with_capacity(track.points.len() * 40);
     let mut times = String::with_capacity(track.points.len() * 12);
+    let mut sigmas = String::with_capacity(track.points.len() * 12);
+    let mut novel = String::with_capacity(track.points.len() * 6);
     for (i, p) in track.points.iter().enumerate() {
         if i > 0 {
             coords.push(',');
             times.push(',');
+            sigmas.push(',');
+            novel.push(',');
         }
+        push_f64(&mut sigmas, p.sigma_m);
+        novel.push_str(if p.novel { "true" } else { "false" });
         let [lon, lat, h] = origin.to_wgs84(p.x, p.y, p.z);
         coords.push('[');
         push_rounded(&mut coords, lon, 1e8);
@@ -759,7 +829,11 @@ pub fn track_to_geojson(track: &Track, origin: &Origin) -> Result<String, TrackF
     let mut props = props.to_string();
     // The frame times, without building a JSON value per frame.
     props.pop();
-    write!(props, ",\"times\":[{times}]}}").expect("writing to a String");
+    write!(
+        props,
+        ",\"times\":[{times}],\"sigma_m\":[{sigmas}],\"novel\":[{novel}]}}"
+    )
+    .expect("writing to a String");
     Ok(format!(
         "{{\"type\":\"FeatureCollection\",\"features\":[{{\"type\":\"Feature\",\
          \"geometry\":{geometry},\"properties\":{props}}}]}}\n"
@@ -961,7 +1035,7 @@ mod tests {
 
     fn sample_track() -> Track {
         Track {
-            format_version: 1,
+            format_version: TRACK_FORMAT_VERSION,
             name: "walk, one".into(),
             points: vec![
                 TrackPoint {
@@ -972,6 +1046,7 @@ mod tests {
                     heading: 0.1,
                     cluster: None,
                     gap: false,
+                    ..TrackPoint::default()
                 },
                 TrackPoint {
                     t: 0.01,
@@ -981,6 +1056,10 @@ mod tests {
                     heading: -std::f64::consts::PI,
                     cluster: Some(17),
                     gap: false,
+                    sigma_m: 0.1f64.hypot(0.2),
+                    cov: [0.01, -1e-300, 0.04],
+                    novelty: 2.0 / 3.0,
+                    novel: true,
                 },
                 TrackPoint {
                     t: 1234.5678901234567,
@@ -990,16 +1069,66 @@ mod tests {
                     heading: 3.0,
                     cluster: None,
                     gap: true,
+                    ..TrackPoint::default()
                 },
             ],
         }
     }
 
-    fn bits(t: &Track) -> Vec<[u64; 5]> {
+    fn bits(t: &Track) -> Vec<[u64; 10]> {
         t.points
             .iter()
-            .map(|p| [p.t, p.x, p.y, p.z, p.heading].map(f64::to_bits))
+            .map(|p| {
+                [
+                    p.t, p.x, p.y, p.z, p.heading, p.sigma_m, p.cov[0], p.cov[1], p.cov[2],
+                    p.novelty,
+                ]
+                .map(f64::to_bits)
+            })
             .collect()
+    }
+
+    /// Tracks written before the uncertainty (version 1, both forms) read back with zero
+    /// uncertainty, and are written again as version 2.
+    #[test]
+    fn version_1_tracks_read_with_zero_uncertainty() {
+        let csv = "# posetrack-track v1\n# name: old\nt,x,y,z,heading,cluster,gap\n0,0,0,0,0.5,,0\n0.5,1.25,-2,0,0.5,3,1\n";
+        let t = track_from_csv(csv).unwrap();
+        assert_eq!(t.format_version, TRACK_FORMAT_VERSION);
+        assert_eq!(
+            (t.points[1].x, t.points[1].cluster, t.points[1].gap),
+            (1.25, Some(3), true)
+        );
+        for p in &t.points {
+            assert_eq!(
+                (p.sigma_m, p.cov, p.novelty, p.novel),
+                (0.0, [0.0; 3], 0.0, false)
+            );
+        }
+        assert!(
+            track_to_csv(&t)
+                .unwrap()
+                .starts_with("# posetrack-track v2\n")
+        );
+        // A version-1 header under the version-2 magic (and the reverse) is refused.
+        let e = track_from_csv(&csv.replace("v1", "v2")).unwrap_err();
+        assert!(matches!(e, TrackFormatError::Csv { line: 3, .. }), "{e}");
+        let json = r#"{"format_version": 1, "name": "old", "points": [
+{"t":0.0,"x":0.0,"y":0.0,"z":0.0,"heading":0.5,"cluster":null,"gap":false}
+]}"#;
+        let t = track_from_json(json).unwrap();
+        assert_eq!(t.format_version, TRACK_FORMAT_VERSION);
+        assert_eq!(
+            t.points[0],
+            TrackPoint {
+                heading: 0.5,
+                ..TrackPoint::default()
+            }
+        );
+        assert!(
+            track_from_json(&json.replace("\"format_version\": 1", "\"format_version\": 3"))
+                .is_err()
+        );
     }
 
     /// Write, read, write: the same track (every bit, `-0` included) and the same text.
@@ -1008,7 +1137,7 @@ mod tests {
         let t = sample_track();
         let text = track_to_csv(&t).unwrap();
         assert!(
-            text.starts_with("# posetrack-track v1\n# name: walk, one\n"),
+            text.starts_with("# posetrack-track v2\n# name: walk, one\n"),
             "{text}"
         );
         let back = track_from_csv(&text).unwrap();
@@ -1085,7 +1214,7 @@ mod tests {
     #[test]
     fn geojson_coordinates_match_the_hand_derivation() {
         let track = Track {
-            format_version: 1,
+            format_version: TRACK_FORMAT_VERSION,
             name: "square".into(),
             points: vec![
                 TrackPoint {
@@ -1096,6 +1225,7 @@ mod tests {
                     heading: 0.0,
                     cluster: None,
                     gap: false,
+                    ..TrackPoint::default()
                 },
                 TrackPoint {
                     t: 1.0,
@@ -1105,6 +1235,7 @@ mod tests {
                     heading: 0.0,
                     cluster: Some(1),
                     gap: false,
+                    ..TrackPoint::default()
                 },
                 TrackPoint {
                     t: 2.0,
@@ -1114,6 +1245,7 @@ mod tests {
                     heading: 0.0,
                     cluster: Some(1),
                     gap: false,
+                    ..TrackPoint::default()
                 },
             ],
         };
@@ -1154,6 +1286,27 @@ mod tests {
         let props = &v["features"][0]["properties"];
         let times: Vec<f64> = serde_json::from_value(props["times"].clone()).unwrap();
         assert_eq!(times, [0.0, 1.0, 2.0]);
+        // Each frame's uncertainty beside its time.
+        let sigmas: Vec<f64> = serde_json::from_value(props["sigma_m"].clone()).unwrap();
+        let novel: Vec<bool> = serde_json::from_value(props["novel"].clone()).unwrap();
+        assert_eq!(
+            sigmas,
+            track.points.iter().map(|p| p.sigma_m).collect::<Vec<_>>()
+        );
+        assert_eq!(
+            novel,
+            track.points.iter().map(|p| p.novel).collect::<Vec<_>>()
+        );
+        let text = track_to_geojson(&sample_track(), &Origin::new(0.0, 0.0, 0.0).unwrap()).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let p = &v["features"][0]["properties"];
+        assert_eq!(
+            (p["sigma_m"][1].as_f64(), &p["novel"]),
+            (
+                Some(0.1f64.hypot(0.2)),
+                &serde_json::json!([false, true, false])
+            )
+        );
         assert_eq!(props["frames"], 3);
         assert_eq!(props["path_length_m"], 2000.0);
     }
@@ -1224,7 +1377,7 @@ mod tests {
     #[test]
     fn summary_counts_frames_length_speed_and_gaps() {
         let s = Track {
-            format_version: 1,
+            format_version: TRACK_FORMAT_VERSION,
             name: String::new(),
             points: vec![
                 TrackPoint {
@@ -1235,6 +1388,7 @@ mod tests {
                     heading: 0.0,
                     cluster: None,
                     gap: false,
+                    ..TrackPoint::default()
                 },
                 TrackPoint {
                     t: 2.0,
@@ -1244,6 +1398,7 @@ mod tests {
                     heading: 0.0,
                     cluster: Some(0),
                     gap: false,
+                    ..TrackPoint::default()
                 },
                 TrackPoint {
                     t: 5.0,
@@ -1253,6 +1408,7 @@ mod tests {
                     heading: 0.0,
                     cluster: None,
                     gap: true,
+                    ..TrackPoint::default()
                 },
             ],
         }

@@ -6,11 +6,11 @@ use super::extract::{ApiJsonRaw, ApiPath};
 use super::idem;
 use crate::core::features::FeatureEncoding;
 use crate::core::kmeans::KMeansAlgorithm;
-use crate::core::model::{ClusterCount, ParamError, TrainParams};
+use crate::core::model::{ClusterCount, Method, ParamError, TrainParams};
 use crate::service::AppState;
 use crate::service::error::ServiceResult;
 use crate::service::idempotency::Answer;
-use crate::service::jobs::TrainJobRequest;
+use crate::service::jobs::{self, TrainJobRequest, TrainingError};
 use crate::storage::{JobRow, JobStatus, ModelRow, Role};
 use axum::Json;
 use axum::extract::State;
@@ -28,6 +28,14 @@ pub struct TrainRequest {
     /// Sessions of this subject to train on, in order: 1 to 10,000, each once.
     #[schema(min_items = 1, max_items = 10000)]
     pub session_ids: Vec<i64>,
+    /// How posture becomes translation: `manifold` (default, the paper's translation
+    /// manifold), `contact` (contact odometry: the pelvis moves by minus the supporting foot's
+    /// motion) or `hybrid` (per cluster, a learned blend of the two). `contact` and `hybrid`
+    /// need a device on each of the seven lower-body segments (pelvis, lfemur, ltibia, lfoot,
+    /// rfemur, rtibia, rfoot) and segment lengths (the session's or the subject's) in every
+    /// training session; otherwise 422 naming what is missing.
+    #[schema(value_type = Option<MethodDoc>)]
+    pub method: Option<Method>,
     /// `euler` (default, the paper's) or `kinematic`.
     #[schema(value_type = Option<FeatureEncodingDoc>)]
     pub features: Option<FeatureEncoding>,
@@ -78,6 +86,20 @@ enum FeatureEncodingDoc {
     Kinematic,
 }
 
+/// The model kinds.
+#[derive(ToSchema)]
+#[schema(as = Method)]
+#[allow(dead_code)]
+#[serde(rename_all = "lowercase")]
+enum MethodDoc {
+    /// The paper's translation manifold: the nearest cluster's map of the posture change.
+    Manifold,
+    /// Contact odometry from the leg devices and the segment lengths.
+    Contact,
+    /// Per cluster, a learned blend of contact odometry and the manifold.
+    Hybrid,
+}
+
 /// The k-means algorithms.
 #[derive(ToSchema)]
 #[schema(as = KMeansAlgorithm)]
@@ -101,7 +123,7 @@ impl TrainRequest {
             ));
         }
         let p = TrainParams {
-            method: d.method,
+            method: self.method.unwrap_or(d.method),
             features,
             latent_dim: self.latent_dim.unwrap_or(features.default_latent_dim()),
             clusters: match (self.clusters, self.cluster_fraction) {
@@ -212,7 +234,7 @@ impl Job {
     responses((status = 202, body = Job, description = "Queued; poll GET /api/v1/jobs/{id}"),
               (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
               (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
-              (status = 422, body = ErrorBody, description = "The Idempotency-Key was used with another request"),
+              (status = 422, body = ErrorBody, description = "A `contact` or `hybrid` model needs what a training session lacks (details.field names the session, details.missing_segments the lower-body segments without a device, details.missing_segment_lengths whether the lengths are missing), or the Idempotency-Key was used with another request"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn train(
@@ -231,12 +253,13 @@ pub async fn train(
     };
     let route = format!("POST /api/v1/subjects/{id}/models");
     let idem = idem::request(&headers, &auth, &route, &[&raw])?;
+    jobs::check_method_inputs(&state, id, &job_req).await?;
     let st = &state;
     idem::run(
         &state,
         idem,
         |claim| async move {
-            let row = crate::service::jobs::submit(st, id, job_req, claim.as_ref()).await?;
+            let row = jobs::submit(st, id, job_req, claim.as_ref()).await?;
             job_answer(st, row)
         },
         |res, _| async move {
@@ -266,11 +289,34 @@ pub async fn get_job(
     Ok(Json(Job::from_row(&state, row)))
 }
 
+impl From<TrainingError> for ApiError {
+    fn from(e: TrainingError) -> ApiError {
+        match e {
+            TrainingError::Service(s) => ApiError::from(s),
+            TrainingError::MethodInputs {
+                index,
+                ref missing_segments,
+                missing_segment_lengths,
+                ..
+            } => ApiError {
+                status: StatusCode::UNPROCESSABLE_ENTITY,
+                ..ApiError::invalid(format!("session_ids[{index}]"), e.to_string())
+            }
+            .with("missing_segments", missing_segments.clone())
+            .with("missing_segment_lengths", missing_segment_lengths),
+        }
+    }
+}
+
 /// A model version (immutable).
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Model {
     pub subject_id: i64,
     pub version: i64,
+    /// How the model turns posture into translation (`manifold` for every model trained
+    /// before the choice existed).
+    #[schema(value_type = MethodDoc)]
+    pub method: Method,
     /// Whether live tracking uses this version.
     pub active: bool,
     /// The engine's training parameters.
@@ -287,10 +333,20 @@ pub struct Model {
     pub created_at: i64,
 }
 
+/// The method of stored training parameters: absent for the paper's (see `TrainParams`).
+fn method_of(params: &serde_json::Value) -> Method {
+    params
+        .get("method")
+        .and_then(|m| m.as_str())
+        .and_then(|m| m.parse().ok())
+        .unwrap_or_default()
+}
+
 fn model_of(r: ModelRow, active: Option<i64>) -> Model {
     Model {
         subject_id: r.subject_id,
         version: r.version,
+        method: method_of(&r.params),
         active: active == Some(r.version),
         params: r.params,
         summary: r.summary,

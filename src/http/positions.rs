@@ -77,6 +77,18 @@ pub struct TrackPoint {
     pub heading: f64,
     pub cluster: Option<i64>,
     pub gap: bool,
+    /// Radial RMS horizontal error the model expects, metres (0 for estimates stored before
+    /// estimates carried their uncertainty).
+    #[schema(minimum = 0.0)]
+    pub sigma_m: f64,
+    /// Horizontal position covariance `[xx, xy, yy]`, m^2.
+    #[schema(min_items = 3, max_items = 3)]
+    pub cov: [f64; 3],
+    /// Distance to the nearest cluster centre over that cluster's RMS member distance.
+    #[schema(minimum = 0.0)]
+    pub novelty: f64,
+    /// `novelty` above the model's threshold (unlike training).
+    pub novel: bool,
 }
 
 /// A subject's history.
@@ -134,6 +146,10 @@ pub async fn track(
             heading: r.heading,
             cluster: r.cluster,
             gap: r.gap,
+            sigma_m: r.sigma_m,
+            cov: r.cov,
+            novelty: r.novelty,
+            novel: r.novel,
         })
         .collect();
     Ok(Json(Track {

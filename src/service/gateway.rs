@@ -442,7 +442,8 @@ pub async fn resume(
 
 /// Resumes a protocol-2 stream after a restart of the service. Its aligner, AHRS filters and a
 /// calibration made on the stream were in memory only: the tracker starts afresh at the last
-/// stored position and heading (the posture reference restarts at the next frame), the grid
+/// stored position and heading with its covariance (the posture reference restarts at the next
+/// frame), the grid
 /// goes on after the last stored frame, and a stored calibration named at `open` is applied
 /// again (one made on the stream is not: the gateway calibrates again).
 async fn resume_v2(
@@ -474,7 +475,14 @@ async fn resume_v2(
         ),
         None => (open.clone(), None),
     };
-    let tracker = tracker_for(&model, &start, None)?;
+    let mut tracker = tracker_for(&model, &start, None)?;
+    // The posture reference restarts, but the position is as uncertain as it was: the fresh
+    // tracker carries the checkpoint's covariance on (its sigma would otherwise drop to 0).
+    if let Some(st) = &checkpoint {
+        let mut fresh = tracker.state();
+        fresh.cov = st.cov;
+        tracker.restore(&fresh).map_err(internal)?;
+    }
     let cal = match params.calibration_id {
         Some(c) => Some(gateway_v2::stored_calibration(state, row.subject_id, c).await?),
         None => None,

@@ -6,7 +6,7 @@
 use super::error::{ServiceError, ServiceResult};
 use super::idempotency::IdemRequest;
 use super::{AppState, analysis, limits};
-use crate::core::model::{Stage, TrainParams};
+use crate::core::model::{Method, Stage, TrainParams};
 use crate::storage::{JobRow, JobStatus};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -87,6 +87,136 @@ pub async fn submit(
         .await?;
     state.jobs.enqueue(row.id);
     Ok(row)
+}
+
+/// Why a training request cannot be queued.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainingError {
+    #[error(transparent)]
+    Service(#[from] ServiceError),
+    /// A `contact` or `hybrid` model needs the lower-body devices and segment lengths, and a
+    /// training session lacks some (the request is well formed but cannot be done with these
+    /// sessions).
+    #[error(
+        "method {method} needs a device on each of the lower-body segments ({}) in every \
+         training session, and segment lengths (the first session's or the subject's, or fitted \
+         from optical positions in every session); session {session_id} {}",
+        crate::core::features::KINEMATIC_SEGMENTS.map(|(role, _)| role).join(", "),
+        lacks(missing_segments, *missing_segment_lengths)
+    )]
+    MethodInputs {
+        method: Method,
+        /// The session's place in `session_ids`.
+        index: usize,
+        session_id: i64,
+        /// The lower-body segments with no device in the session.
+        missing_segments: Vec<String>,
+        /// No segment lengths are given (first session, subject) and this session has no
+        /// optical positions to fit them from.
+        missing_segment_lengths: bool,
+    },
+}
+
+fn lacks(segments: &[String], lengths: bool) -> String {
+    let devices = (!segments.is_empty()).then(|| {
+        format!(
+            "has no device on {} {}",
+            if segments.len() == 1 {
+                "segment"
+            } else {
+                "segments"
+            },
+            segments.join(", ")
+        )
+    });
+    let lengths = lengths.then(|| {
+        "has no optical positions to fit segment lengths from, and none are given (set the \
+         subject's segment_lengths)"
+            .to_string()
+    });
+    [devices, lengths]
+        .into_iter()
+        .flatten()
+        .collect::<Vec<_>>()
+        .join(" and ")
+}
+
+/// What a `contact` or `hybrid` model needs of a stored session: its devices' segments and
+/// whether it has segment lengths (the frames are skipped, not kept).
+#[derive(serde::Deserialize)]
+struct SessionHead {
+    devices: Vec<crate::core::session::Device>,
+    #[serde(default)]
+    segment_lengths: Option<serde::de::IgnoredAny>,
+}
+
+/// Checks, before a training job is queued, that its sessions have what the method needs, as
+/// the engine's training will ask (`core::hybrid`): for `contact` and `hybrid`, a device on each
+/// lower-body segment (by the names the kinematic encoding accepts) in every session, and
+/// segment lengths: the first session's (else the subject's, which training fills in), or, when
+/// none are given, optical positions in every session to fit them from. Nothing to check for
+/// `manifold`. The session ids are checked first (as [`submit`] checks them: how many, repeats,
+/// each the subject's), so no more bodies are read than a request may name. What the engine
+/// still refuses (a length fit that fails) is the job's `error`.
+pub async fn check_method_inputs(
+    state: &AppState,
+    subject_id: i64,
+    request: &TrainJobRequest,
+) -> Result<(), TrainingError> {
+    let method = request.params.method;
+    if method.is_manifold() {
+        return Ok(());
+    }
+    check_session_ids(state, subject_id, &request.session_ids).await?;
+    let subject = state
+        .store
+        .subject(subject_id)
+        .await
+        .map_err(ServiceError::from)?;
+    let subject_lengths = subject
+        .segment_lengths
+        .as_ref()
+        .is_some_and(|v| !v.is_null());
+    let mut lengths_given = subject_lengths;
+    for (index, &session_id) in request.session_ids.iter().enumerate() {
+        let field = || format!("session_ids[{index}]");
+        let row = state
+            .store
+            .session(subject_id, session_id)
+            .await
+            .map_err(|e| ServiceError::from(e).in_field(field()))?;
+        let body = state
+            .store
+            .session_body(subject_id, session_id)
+            .await
+            .map_err(|e| ServiceError::from(e).in_field(field()))?;
+        let head: SessionHead = serde_json::from_str(&body)
+            .map_err(|e| ServiceError::internal(format!("stored session {session_id}: {e}")))?;
+        if index == 0 {
+            lengths_given |= head.segment_lengths.is_some();
+        }
+        let missing_segments: Vec<String> = crate::core::features::KINEMATIC_SEGMENTS
+            .iter()
+            .filter(|(_, names)| {
+                !head
+                    .devices
+                    .iter()
+                    .any(|d| names.contains(&d.segment.as_str()))
+            })
+            .map(|(role, _)| role.to_string())
+            .collect();
+        let missing_segment_lengths = !lengths_given && !row.has_ground_truth;
+        if !missing_segments.is_empty() || missing_segment_lengths {
+            return Err(TrainingError::MethodInputs {
+                method,
+                index,
+                session_id,
+                missing_segments,
+                missing_segment_lengths,
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Session ids of a training or evaluation request: 1 to [`limits::MAX_SESSION_IDS`], no

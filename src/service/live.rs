@@ -57,6 +57,20 @@ pub struct Position {
     pub cluster: Option<u32>,
     /// True when the interval ending here was a gap (not integrated).
     pub gap: bool,
+    /// The radial RMS horizontal error the model expects, metres: `sqrt(cov[0] + cov[2])`
+    /// (0 for a model without an error model, and for estimates stored before it existed).
+    #[schema(minimum = 0.0)]
+    pub sigma_m: f64,
+    /// Horizontal position covariance `[xx, xy, yy]`, m^2, in the map frame.
+    #[schema(min_items = 3, max_items = 3)]
+    pub cov: [f64; 3],
+    /// How unlike training the posture change is: its distance to the nearest cluster centre
+    /// over that cluster's RMS member distance (0 on a stream's first sample and on gaps).
+    #[schema(minimum = 0.0)]
+    pub novelty: f64,
+    /// `novelty` above the model's threshold: the posture change is unlike anything trained on,
+    /// so the estimate is less trustworthy than `sigma_m` says.
+    pub novel: bool,
 }
 
 impl Position {
@@ -73,6 +87,10 @@ impl Position {
             heading: r.heading,
             cluster: r.cluster.map(|c| c as u32),
             gap: r.gap,
+            sigma_m: r.sigma_m,
+            cov: r.cov,
+            novelty: r.novelty,
+            novel: r.novel,
         }
     }
     /// The values a block stores.
@@ -85,6 +103,10 @@ impl Position {
             heading: self.heading,
             cluster: self.cluster,
             gap: self.gap,
+            cov: self.cov,
+            sigma_m: self.sigma_m,
+            novelty: self.novelty,
+            novel: self.novel,
         }
     }
 }
@@ -146,6 +168,10 @@ impl StreamCore {
             heading: e.heading,
             cluster: e.cluster,
             gap: e.gap,
+            sigma_m: e.sigma_m,
+            cov: e.cov,
+            novelty: e.novelty,
+            novel: e.novel,
         };
         self.next_seq += 1;
         self.last = Some(p.clone());

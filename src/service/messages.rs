@@ -532,6 +532,14 @@ pub struct EstimateMsg {
     pub heading: f64,
     pub cluster: Option<u32>,
     pub gap: bool,
+    /// Radial RMS horizontal error the model expects, metres (`sqrt(cov[0] + cov[2])`).
+    pub sigma_m: f64,
+    /// Horizontal position covariance `[xx, xy, yy]`, m^2.
+    pub cov: [f64; 3],
+    /// Distance to the nearest cluster centre over that cluster's RMS member distance.
+    pub novelty: f64,
+    /// `novelty` above the model's threshold.
+    pub novel: bool,
 }
 
 impl From<&Position> for EstimateMsg {
@@ -545,6 +553,10 @@ impl From<&Position> for EstimateMsg {
             heading: p.heading,
             cluster: p.cluster,
             gap: p.gap,
+            sigma_m: p.sigma_m,
+            cov: p.cov,
+            novelty: p.novelty,
+            novel: p.novel,
         }
     }
 }
@@ -933,6 +945,10 @@ mod tests {
             heading: 0.1,
             cluster: None,
             gap: false,
+            sigma_m: 0.25,
+            cov: [0.04, -0.01, 0.0225],
+            novelty: 1.5,
+            novel: true,
         };
         let v: serde_json::Value = serde_json::from_str(&to_text(&GatewayOut::Estimate {
             estimate: e,
@@ -943,5 +959,11 @@ mod tests {
         assert_eq!(v["seq"], 4);
         assert_eq!(v["durable_seq"], 2);
         assert!(v["cluster"].is_null());
+        assert_eq!(v["sigma_m"], 0.25);
+        assert_eq!(v["cov"], serde_json::json!([0.04, -0.01, 0.0225]));
+        assert_eq!(
+            (&v["novelty"], &v["novel"]),
+            (&serde_json::json!(1.5), &serde_json::json!(true))
+        );
     }
 }

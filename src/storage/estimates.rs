@@ -2,17 +2,27 @@
 //!
 //! A block is one row of `estimate_blocks`: consecutive seqs of one stream (at most
 //! [`MAX_BLOCK`] estimates spanning at most [`MAX_BLOCK_SPAN_S`] of stream time), packed
-//! little-endian in `data`, [`RECORD`] bytes each:
+//! little-endian in `data`, in one of two record layouts:
 //!
-//! | bytes | field |
-//! |---|---|
-//! | 0..40 | `t`, `x`, `y`, `z`, `heading` (f64) |
-//! | 40..44 | `cluster` (u32; `u32::MAX` for none) |
-//! | 44 | `gap` (0 or 1) |
+//! | bytes | field | layout |
+//! |---|---|---|
+//! | 0..40 | `t`, `x`, `y`, `z`, `heading` (f64) | 1 and 2 |
+//! | 40..44 | `cluster` (u32; `u32::MAX` for none) | 1 and 2 |
+//! | 44 | flags: bit 0 `gap`; layout 2 also bit 1 `novel` | 1 and 2 |
+//! | 45..69 | `cov` `[xx, xy, yy]` (f64, m^2) | 2 |
+//! | 69..77 | `sigma_m` (f64) | 2 |
+//! | 77..85 | `novelty` (f64) | 2 |
+//!
+//! Layout 1 ([`RECORD`], 45 bytes) is every block written before estimates carried their
+//! uncertainty; it reads back with zero `cov`, `sigma_m` and `novelty` and `novel` false, which
+//! is what the tracker gives for a model without an error model. Layout 2 ([`RECORD_V2`], 85
+//! bytes) carries the uncertainty. A block's layout is told by its length (`n * 45` or `n * 85`
+//! bytes, never both for `n >= 1`), so no column or migration is needed and old databases read
+//! as they are; a block whose estimates all have zero uncertainty is still written in layout 1.
 //!
 //! seq is `first_seq + i`. The values are the f64 bits the gateway was sent, so a stored estimate
-//! is bit-identical to the answer. Per estimate that is 45 bytes of data plus a share of one row
-//! and two index entries per block (see BENCHMARKS.md for the measured disk per estimate).
+//! is bit-identical to the answer. Per estimate that is 45 or 85 bytes of data plus a share of
+//! one row and two index entries per block (see BENCHMARKS.md for the measured disk per estimate).
 
 use super::{Result, Store, StoreError, now_ms};
 use crate::core::metrics::downsample_indices;
@@ -20,8 +30,10 @@ use serde::{Deserialize, Serialize};
 use sqlx::{AssertSqlSafe, Row};
 use std::collections::HashMap;
 
-/// Bytes per packed estimate.
+/// Bytes per packed estimate in layout 1 (no uncertainty).
 pub const RECORD: usize = 45;
+/// Bytes per packed estimate in layout 2 (with the uncertainty).
+pub const RECORD_V2: usize = 85;
 /// Estimates per block at most (the `n` check of the table).
 pub const MAX_BLOCK: usize = 256;
 /// Stream time one block spans at most, seconds. A history query with a lower time bound
@@ -41,10 +53,18 @@ pub struct EstimateRow {
     pub heading: f64,
     pub cluster: Option<i64>,
     pub gap: bool,
+    /// Horizontal position covariance `[xx, xy, yy]`, m^2 (zeros in a layout-1 block).
+    pub cov: [f64; 3],
+    /// Radial RMS horizontal error, metres.
+    pub sigma_m: f64,
+    /// Distance to the nearest centre over that cluster's RMS member distance.
+    pub novelty: f64,
+    /// `novelty` above the model's threshold.
+    pub novel: bool,
 }
 
 /// An estimate's values as a block stores them.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Packed {
     pub t: f64,
     pub x: f64,
@@ -53,50 +73,90 @@ pub struct Packed {
     pub heading: f64,
     pub cluster: Option<u32>,
     pub gap: bool,
+    pub cov: [f64; 3],
+    pub sigma_m: f64,
+    pub novelty: f64,
+    pub novel: bool,
 }
 
 impl Packed {
-    fn write(&self, out: &mut Vec<u8>) {
+    /// Whether the estimate carries no uncertainty (every bit of it zero: `-0.0` counts as
+    /// uncertainty, so that layout 1 never loses a bit).
+    fn without_uncertainty(&self) -> bool {
+        !self.novel
+            && self
+                .cov
+                .iter()
+                .chain([&self.sigma_m, &self.novelty])
+                .all(|v| v.to_bits() == 0)
+    }
+
+    fn write(&self, out: &mut Vec<u8>, layout2: bool) {
         for v in [self.t, self.x, self.y, self.z, self.heading] {
             out.extend_from_slice(&v.to_le_bytes());
         }
         out.extend_from_slice(&self.cluster.unwrap_or(u32::MAX).to_le_bytes());
-        out.push(self.gap as u8);
+        out.push(self.gap as u8 | ((self.novel as u8) << 1));
+        if layout2 {
+            for v in [
+                self.cov[0],
+                self.cov[1],
+                self.cov[2],
+                self.sigma_m,
+                self.novelty,
+            ] {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
     }
 
+    /// One record of either layout (`b` is [`RECORD`] or [`RECORD_V2`] bytes).
     fn read(b: &[u8]) -> Packed {
-        let f = |i: usize| f64::from_le_bytes(b[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
+        let f = |i: usize| f64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"));
         let c = u32::from_le_bytes(b[40..44].try_into().expect("4 bytes"));
+        let layout2 = b.len() == RECORD_V2;
+        let g = |i: usize| if layout2 { f(i) } else { 0.0 };
         Packed {
             t: f(0),
-            x: f(1),
-            y: f(2),
-            z: f(3),
-            heading: f(4),
+            x: f(8),
+            y: f(16),
+            z: f(24),
+            heading: f(32),
             cluster: (c != u32::MAX).then_some(c),
-            gap: b[44] != 0,
+            gap: b[44] & 1 != 0,
+            cov: [g(45), g(53), g(61)],
+            sigma_m: g(69),
+            novelty: g(77),
+            novel: layout2 && b[44] & 2 != 0,
         }
     }
 }
 
-/// Packs estimates for a block's `data`.
+/// Packs estimates for a block's `data`: layout 2 when any of them carries uncertainty, else
+/// layout 1 (see the module's documentation).
 pub fn encode(estimates: &[Packed]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(estimates.len() * RECORD);
+    let layout2 = !estimates.iter().all(Packed::without_uncertainty);
+    let record = if layout2 { RECORD_V2 } else { RECORD };
+    let mut out = Vec::with_capacity(estimates.len() * record);
     for e in estimates {
-        e.write(&mut out);
+        e.write(&mut out, layout2);
     }
     out
 }
 
-/// Unpacks a block's `data` (`n` estimates).
+/// Unpacks a block's `data` (`n` estimates, either layout).
 pub fn decode(data: &[u8], n: usize) -> Result<Vec<Packed>> {
-    if data.len() != n * RECORD {
+    let record = if n > 0 && data.len() == n * RECORD_V2 {
+        RECORD_V2
+    } else if data.len() == n * RECORD {
+        RECORD
+    } else {
         return Err(StoreError::Conflict(format!(
             "an estimate block holds {} bytes for {n} estimates",
             data.len()
         )));
-    }
-    Ok(data.chunks_exact(RECORD).map(Packed::read).collect())
+    };
+    Ok(data.chunks_exact(record).map(Packed::read).collect())
 }
 
 /// Consecutive estimates of one stream to store as one block (`estimates` is not empty, at most
@@ -148,6 +208,10 @@ fn est_row(stream_id: &str, subject_id: i64, seq: i64, p: &Packed) -> EstimateRo
         heading: p.heading,
         cluster: p.cluster.map(i64::from),
         gap: p.gap,
+        cov: p.cov,
+        sigma_m: p.sigma_m,
+        novelty: p.novelty,
+        novel: p.novel,
     }
 }
 
@@ -599,6 +663,7 @@ impl Store {
                         heading: r.get(5),
                         cluster: r.get::<Option<i64>, _>(6).map(|c| c as u32),
                         gap: r.get::<i64, _>(7) != 0,
+                        ..Packed::default()
                     };
                     cut.push(r.get(0), p);
                 }
@@ -728,7 +793,29 @@ mod tests {
             heading: -std::f64::consts::PI,
             cluster: if t > 1.0 { Some(7) } else { None },
             gap: t > 2.0,
+            cov: [t * 1e-3, -t * 1e-4, t * 2e-3],
+            sigma_m: (t * 3e-3).sqrt(),
+            novelty: t / 7.0,
+            novel: t > 1.2,
         }
+    }
+
+    fn assert_same(a: &Packed, b: &Packed) {
+        for (x, y) in [
+            (a.t, b.t),
+            (a.x, b.x),
+            (a.y, b.y),
+            (a.z, b.z),
+            (a.heading, b.heading),
+            (a.cov[0], b.cov[0]),
+            (a.cov[1], b.cov[1]),
+            (a.cov[2], b.cov[2]),
+            (a.sigma_m, b.sigma_m),
+            (a.novelty, b.novelty),
+        ] {
+            assert_eq!(x.to_bits(), y.to_bits());
+        }
+        assert_eq!((a.cluster, a.gap, a.novel), (b.cluster, b.gap, b.novel));
     }
 
     #[test]
@@ -738,24 +825,65 @@ mod tests {
             .map(|&t| p(t))
             .collect();
         let data = encode(&v);
-        assert_eq!(data.len(), v.len() * RECORD);
+        assert_eq!(data.len(), v.len() * RECORD_V2);
         let back = decode(&data, v.len()).unwrap();
         for (a, b) in v.iter().zip(&back) {
-            for (x, y) in [
-                (a.t, b.t),
-                (a.x, b.x),
-                (a.y, b.y),
-                (a.z, b.z),
-                (a.heading, b.heading),
-            ] {
-                assert_eq!(x.to_bits(), y.to_bits());
-            }
-            assert_eq!((a.cluster, a.gap), (b.cluster, b.gap));
+            assert_same(a, b);
         }
         assert!(
             decode(&data[1..], v.len()).is_err(),
             "a short blob is refused"
         );
+        // One estimate with uncertainty makes the whole block layout 2; -0.0 counts.
+        let mut w: Vec<Packed> = v
+            .iter()
+            .map(|e| Packed {
+                cov: [0.0; 3],
+                sigma_m: 0.0,
+                novelty: 0.0,
+                novel: false,
+                ..*e
+            })
+            .collect();
+        assert_eq!(encode(&w).len(), w.len() * RECORD);
+        w[3].novelty = -0.0;
+        let data = encode(&w);
+        assert_eq!(data.len(), w.len() * RECORD_V2);
+        assert_eq!(
+            decode(&data, w.len()).unwrap()[3].novelty.to_bits(),
+            (-0.0f64).to_bits()
+        );
+        w[3].novelty = 0.0;
+        w[5].novel = true;
+        assert_eq!(encode(&w).len(), w.len() * RECORD_V2);
+        assert!(decode(&encode(&w), w.len()).unwrap()[5].novel);
+    }
+
+    /// A block as every build before the uncertainty wrote it (45 bytes a record, written out
+    /// by hand here, not by [`encode`]) reads back with its values and zero uncertainty.
+    #[test]
+    fn layout_1_blocks_read_back_without_uncertainty() {
+        let mut data = Vec::new();
+        for (i, (cluster, gap)) in [(u32::MAX, 0u8), (7, 0), (u32::MAX, 1)].iter().enumerate() {
+            for v in [i as f64 * 0.01, 1.5 + i as f64, -2.25, 0.125, 0.5] {
+                data.extend_from_slice(&v.to_le_bytes());
+            }
+            data.extend_from_slice(&cluster.to_le_bytes());
+            data.push(*gap);
+        }
+        assert_eq!(data.len(), 3 * RECORD);
+        let back = decode(&data, 3).unwrap();
+        assert_eq!(back[1].x, 2.5);
+        assert_eq!(back[1].cluster, Some(7));
+        assert_eq!((back[0].cluster, back[2].gap), (None, true));
+        for e in &back {
+            assert_eq!(
+                (e.cov, e.sigma_m, e.novelty, e.novel),
+                ([0.0; 3], 0.0, 0.0, false)
+            );
+        }
+        // Re-encoded without uncertainty it is the same bytes.
+        assert_eq!(encode(&back), data);
     }
 
     #[test]

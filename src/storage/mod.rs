@@ -33,7 +33,7 @@ type Result<T> = std::result::Result<T, StoreError>;
 mod estimates;
 pub use estimates::{
     BlockCutter, BlockWrite, CheckpointRow, EstimateRow, MAX_BLOCK, MAX_BLOCK_SPAN_S, Packed,
-    RECORD, StreamRow, decode as decode_block, encode as encode_block,
+    RECORD, RECORD_V2, StreamRow, decode as decode_block, encode as encode_block,
 };
 mod tracks;
 pub use tracks::{NewTrack, TrackRow};

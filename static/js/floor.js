@@ -1,7 +1,7 @@
 // The floor plan: a canvas in metres (world x to the right, y up; the service's frame is Z-up with
 // x, y horizontal) with a grid, axis labels and a scale bar, pan by dragging and zoom with the
-// wheel, and the drawing of tracks, fading trails and heading markers. The live view and the
-// history replay both draw through it.
+// wheel, and the drawing of tracks, fading trails, heading markers and uncertainty halos. The live
+// view and the history replay both draw through it.
 
 const NICE = [1, 2, 5];
 
@@ -24,6 +24,9 @@ function label(v, step) {
   const decimals = Math.max(0, -Math.floor(Math.log10(step) + 1e-9));
   return `${v.toFixed(decimals)}`;
 }
+
+/** The outline of a novel estimate and the marks of novel intervals. */
+export const NOVEL_COLOUR = '#f97316';
 
 const MIN_SCALE = 0.2; // px per metre
 const MAX_SCALE = 4000;
@@ -407,8 +410,59 @@ export class FloorView {
     }
   }
 
-  /** A subject: a disc, an arrow along `heading` (radians from +x, counter-clockwise), a label. */
-  marker(x, y, heading, colour, text = '', { highlight = false, radius = 7, alpha = 1 } = {}) {
+  /**
+   * The uncertainty halo around an estimate: a translucent ellipse from the horizontal
+   * covariance `cov` = [xx, xy, yy] (m^2), its semi-axes sqrt(2 lambda) along the covariance's
+   * eigenvectors, so that their RMS is `sigma` = sqrt(xx + yy) (the radial RMS error) and an
+   * isotropic covariance gives the circle of radius sigma. Without a usable covariance, the
+   * circle of radius `sigma`. Returns what was drawn, in CSS pixels ({rPx: sigma * scale, aPx,
+   * bPx, angle}), or null when there is no halo (sigma 0 or not a number) or it is off screen.
+   */
+  halo(x, y, sigma, cov, colour, { alpha = 0.16 } = {}) {
+    if (!(sigma > 0) || !Number.isFinite(sigma)) return null;
+    const s = this.scale;
+    let a = sigma;
+    let b = sigma;
+    let angle = 0;
+    if (Array.isArray(cov) && cov.length === 3 && cov.every(Number.isFinite) && cov[0] + cov[2] > 0) {
+      const [xx, xy, yy] = cov;
+      const mean = (xx + yy) / 2;
+      const d = Math.hypot((xx - yy) / 2, xy);
+      const l1 = mean + d;
+      const l2 = Math.max(0, mean - d);
+      // Scaled so that sqrt((a^2 + b^2) / 2) = sigma even when cov's trace and sigma differ
+      // in the last bits.
+      const k = sigma / Math.sqrt(l1 + l2);
+      a = Math.sqrt(2 * l1) * k;
+      b = Math.sqrt(2 * l2) * k;
+      angle = 0.5 * Math.atan2(2 * xy, xx - yy);
+    }
+    const [px, py] = this.toScreen(x, y);
+    const rPx = sigma * s;
+    const drawn = { rPx, aPx: a * s, bPx: b * s, angle };
+    const reach = Math.max(drawn.aPx, drawn.bPx);
+    if (px < -reach || py < -reach || px > this.width + reach || py > this.height + reach) return null;
+    const ctx = this.ctx;
+    ctx.save();
+    ctx.beginPath();
+    // The screen's y points down: the world angle turns the other way.
+    ctx.ellipse(px, py, Math.max(drawn.aPx, 0.5), Math.max(drawn.bPx, 0.5), -angle, 0, 2 * Math.PI);
+    ctx.globalAlpha = alpha;
+    ctx.fillStyle = colour;
+    ctx.fill();
+    ctx.globalAlpha = Math.min(1, alpha * 3);
+    ctx.lineWidth = 1;
+    ctx.strokeStyle = colour;
+    ctx.stroke();
+    ctx.restore();
+    return drawn;
+  }
+
+  /**
+   * A subject: a disc, an arrow along `heading` (radians from +x, counter-clockwise), a label.
+   * `novel` outlines the disc in orange (the estimate's posture change is unlike training).
+   */
+  marker(x, y, heading, colour, text = '', { highlight = false, radius = 7, alpha = 1, novel = false } = {}) {
     const ctx = this.ctx;
     const [px, py] = this.toScreen(x, y);
     if (px < -60 || py < -60 || px > this.width + 60 || py > this.height + 60) return;
@@ -443,8 +497,8 @@ export class FloorView {
     ctx.arc(px, py, radius, 0, 2 * Math.PI);
     ctx.fillStyle = colour;
     ctx.fill();
-    ctx.lineWidth = 2;
-    ctx.strokeStyle = '#ffffff';
+    ctx.lineWidth = novel ? 3 : 2;
+    ctx.strokeStyle = novel ? NOVEL_COLOUR : '#ffffff';
     ctx.stroke();
     if (text) {
       ctx.font = '600 12px system-ui, -apple-system, "Segoe UI", Roboto, sans-serif';

@@ -1,11 +1,13 @@
 // History and replay (#/history): a subject's stored estimates over a sample-time range, drawn on
 // the same floor plan as the live view and replayed with a time slider, play/pause and speed, the
 // view following the marker. The same floor plan shows a track result of a stored session (the
-// tracks panel below it, tracks.js), replayed alike.
+// tracks panel below it, tracks.js), replayed alike. The replayed marker carries the estimate's
+// uncertainty halo; the runs of novel estimates (posture changes unlike the model's training) are
+// marked in orange on the path and under the time slider.
 
 import { api } from './api.js';
 import { probe } from './probe.js';
-import { FloorView } from './floor.js';
+import { FloorView, NOVEL_COLOUR } from './floor.js';
 import { initTracks, refreshTracks } from './tracks.js';
 import { el, num, duration, subjectColour, say } from './util.js';
 import {
@@ -46,12 +48,14 @@ function timeline(points) {
   const hs = new Float64Array(n);
   const ts = new Float64Array(n);
   const T = new Float64Array(n);
+  const sg = new Float64Array(n);
   for (let i = 0; i < n; i++) {
     const p = points[i];
     xs[i] = p.x;
     ys[i] = p.y;
     hs[i] = p.heading;
     ts[i] = p.t;
+    sg[i] = Number(p.sigma_m) || 0;
     if (i > 0) {
       const same = p.stream_id === points[i - 1].stream_id;
       const dt = p.t - points[i - 1].t;
@@ -69,7 +73,30 @@ function timeline(points) {
     px.push(xs[i]);
     py.push(ys[i]);
   }
-  return { xs, ys, hs, ts, T, px, py };
+  return { xs, ys, hs, ts, T, sg, px, py, novel: novelRuns(points) };
+}
+
+/**
+ * The runs of consecutive novel points of one stream, as index ranges [first, last]: the
+ * interval ending at a novel point was unlike training, so a run's mark starts at the point
+ * before its first (when that is of the same stream).
+ */
+function novelRuns(points) {
+  const runs = [];
+  let start = -1;
+  for (let i = 0; i <= points.length; i++) {
+    const p = points[i];
+    const novel = !!(p && p.novel);
+    const cont = novel && start >= 0 && p.stream_id === points[i - 1].stream_id;
+    if (start >= 0 && !cont) {
+      runs.push([start, i - 1]);
+      start = -1;
+    }
+    if (novel && start < 0) {
+      start = i > 0 && points[i - 1].stream_id === p.stream_id ? i - 1 : i;
+    }
+  }
+  return runs;
 }
 
 /** The index i with T[i] <= t < T[i+1]. */
@@ -106,6 +133,7 @@ function stateAt(t) {
     y: ys[i] + (ys[j] - ys[i]) * f,
     heading: angleLerp(hs[i], hs[j], f),
     t: ts[i] + (ts[j] - ts[i]) * f,
+    sigma: track.tl.sg[i] + (track.tl.sg[j] - track.tl.sg[i]) * f,
     point: track.points[i],
   };
 }
@@ -125,12 +153,22 @@ function draw() {
   const k = track.drawIndex[s.i] + 1;
   view.polyline(px, py, 0, k, { colour, width: 2.5, alpha: 1 });
   if (k > 0) view.polyline([px[k - 1], s.x], [py[k - 1], s.y], 0, 2, { colour, width: 2.5 });
+  // The novel runs on top, in the drawing arrays' indices (a run never crosses a stream).
+  for (const [a, b] of track.tl.novel) {
+    const da = track.drawIndex[a];
+    const db = track.drawIndex[b];
+    if (db > da) view.polyline(px, py, da, db + 1, { colour: NOVEL_COLOUR, width: 4, alpha: 0.8 });
+    else view.halo(track.tl.xs[a], track.tl.ys[a], 4 / view.scale, null, NOVEL_COLOUR, { alpha: 0.6 });
+  }
   const n = track.points.length;
   view.spot(track.tl.xs[0], track.tl.ys[0], '#16a34a', 'start');
   view.spot(track.tl.xs[n - 1], track.tl.ys[n - 1], '#dc2626', 'end');
   const subject = subjectById(track.subjectId);
-  view.marker(s.x, s.y, s.heading, colour, subject ? subject.name : `subject ${track.subjectId}`, {
+  view.halo(s.x, s.y, s.sigma, s.point.cov, colour);
+  const name = subject ? subject.name : `subject ${track.subjectId}`;
+  view.marker(s.x, s.y, s.heading, colour, s.sigma > 0 ? `${name} ±${num(s.sigma, 2)} m` : name, {
     highlight: $.follow.checked,
+    novel: !!s.point.novel,
   });
   view.end();
 }
@@ -146,8 +184,10 @@ function updateReadout() {
     track.source === 'track'
       ? `track of job #${track.jobId}, frame ${s.point.seq}`
       : `stream ${s.point.stream_id.slice(0, 8)}…, seq ${s.point.seq}`;
+  const unc = s.sigma > 0 ? ` ±${num(s.sigma, 2)} m` : '';
+  const novel = s.point.novel ? ` · novel (${num(s.point.novelty, 2)})` : '';
   $.time.textContent =
-    `t = ${num(s.t, 2)} s · x ${num(s.x, 2)} m, y ${num(s.y, 2)} m · ` +
+    `t = ${num(s.t, 2)} s · x ${num(s.x, 2)} m, y ${num(s.y, 2)} m${unc}${novel} · ` +
     `replay ${duration(replayT)} / ${duration(end)} · ${where}`;
   if (document.activeElement !== $.slider) $.slider.value = String(replayT);
 }
@@ -190,7 +230,30 @@ function publish() {
     playing,
     x: s ? s.x : null,
     y: s ? s.y : null,
+    sigmaM: s ? s.sigma : null,
+    novel: track.novelCount,
+    novelIntervals: track.tl.novel.map(([a, b]) => [track.points[a].t, track.points[b].t]),
   };
+}
+
+/** The novel runs under the slider, placed by replay time. */
+function markTimeline() {
+  const spans = [];
+  if (track && track.points.length > 1) {
+    const T = track.tl.T;
+    const end = T[T.length - 1] || 1;
+    for (const [a, b] of track.tl.novel) {
+      const left = (100 * T[a]) / end;
+      const width = (100 * (T[b] - T[a])) / end;
+      spans.push(
+        el('span', {
+          style: `left:${left}%;width:${width}%`,
+          title: `novel: t ${num(track.points[a].t, 2)} to ${num(track.points[b].t, 2)} s`,
+        }),
+      );
+    }
+  }
+  $.novel.replaceChildren(...spans);
 }
 
 function setPlaying(on) {
@@ -224,7 +287,8 @@ function install(points, meta) {
     maxY = Math.max(maxY, points[i].y);
   }
   const extent = points.length ? Math.hypot(maxX - minX, maxY - minY) : 0;
-  track = { points, tl, drawIndex, extent, ...meta };
+  const novelCount = points.reduce((c, p) => c + (p.novel ? 1 : 0), 0);
+  track = { points, tl, drawIndex, extent, novelCount, ...meta };
   replayT = 0;
   publish();
   const end = points.length ? tl.T[tl.T.length - 1] : 0;
@@ -232,6 +296,7 @@ function install(points, meta) {
   $.slider.value = '0';
   $.slider.disabled = points.length < 2;
   $.play.disabled = points.length < 2;
+  markTimeline();
   if (points.length) view.fit(minX, maxX, minY, maxY, { minSpan: 4 });
 }
 
@@ -257,6 +322,9 @@ async function load() {
         $.info,
         `${points.length} points` +
           (res.total > points.length ? ` (of ${res.total}, evenly thinned)` : '') +
+          (track.tl.novel.length
+            ? ` · ${track.tl.novel.length} novel interval${track.tl.novel.length === 1 ? '' : 's'}`
+            : '') +
           ` · sample time ${num(points[0].t, 2)} to ${num(points[points.length - 1].t, 2)} s · ` +
           `${streams} stream${streams === 1 ? '' : 's'}`,
       );
@@ -325,6 +393,7 @@ function init() {
     load: 'history-load',
     canvas: 'history-canvas',
     slider: 'replay-slider',
+    novel: 'replay-novel',
     play: 'replay-play',
     speed: 'replay-speed',
     follow: 'replay-follow',

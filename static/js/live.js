@@ -1,7 +1,9 @@
 // The live view (#/live): the operator WebSocket feeds the latest estimate of every subject; the
 // floor plan is drawn once per animation frame (never once per message) with a fading trail and a
-// heading arrow per subject; the side list shows state, speed and model, and follows a subject on
-// click. The socket reconnects with backoff while the view is open.
+// heading arrow per subject, and around each dot its uncertainty halo (the estimate's covariance,
+// radial RMS sigma_m; the dot outlined in orange while the estimate is novel); the side list shows
+// state, speed, sigma and model, and follows a subject on click. The socket reconnects with
+// backoff while the view is open.
 
 import { api, wsUrl, getToken } from './api.js';
 import { FloorView, Trail } from './floor.js';
@@ -68,6 +70,10 @@ function trackFor(id) {
       model: null,
       cluster: null,
       gap: false,
+      sigma: 0,
+      cov: null,
+      novelty: 0,
+      novel: false,
       lastWall: 0,
       streamed: false,
       trail: new Trail({ maxPoints: 900, minStep: 0.03, minDt: 0.25 }),
@@ -104,6 +110,10 @@ function apply(p, fromSnapshot) {
   tr.model = p.model_version;
   tr.cluster = p.cluster;
   tr.gap = !!p.gap;
+  tr.sigma = Number(p.sigma_m) || 0;
+  tr.cov = Array.isArray(p.cov) ? p.cov : null;
+  tr.novelty = Number(p.novelty) || 0;
+  tr.novel = !!p.novel;
   tr.changed = true;
   if (fromSnapshot) {
     tr.lastWall = tr.lastWall || Date.now();
@@ -123,6 +133,19 @@ function apply(p, fromSnapshot) {
   m.heading = p.heading;
   m.t = p.t;
   m.seq = p.seq;
+  m.sigma_m = tr.sigma;
+  m.cov = tr.cov;
+  m.novelty = tr.novelty;
+  m.novel = tr.novel;
+}
+
+/** The label on the map: the name, and the expected error once there is one. */
+function labelOf(tr) {
+  return tr.sigma > 0 ? `${nameOf(tr.id)} ±${sigmaText(tr.sigma)}` : nameOf(tr.id);
+}
+
+function sigmaText(sigma) {
+  return sigma < 1 ? `${Math.round(sigma * 100)} cm` : `${num(sigma, sigma < 10 ? 2 : 1)} m`;
 }
 
 function speedOf(tr) {
@@ -274,6 +297,7 @@ function buildList() {
         'div',
         { class: 'subject-side' },
         el('div', { class: 'subject-speed' }),
+        el('div', { class: 'subject-sigma', title: 'Expected horizontal error (radial RMS), from the model' }),
         el('div', { class: 'subject-model muted' }),
       ),
     );
@@ -307,6 +331,7 @@ function updateListText(now) {
     const state = li.querySelector('.subject-state');
     const speed = li.querySelector('.subject-speed');
     const model = li.querySelector('.subject-model');
+    const sigma = li.querySelector('.subject-sigma');
     const s = subjectById(id);
     li.classList.toggle('following', following === id);
     if (!tr) {
@@ -314,7 +339,8 @@ function updateListText(now) {
       setText(speed, '');
       const v = s && s.active_model_version;
       setText(model, v ? `model v${v}` : 'no model');
-      li.classList.remove('streaming');
+      setText(sigma, '');
+      li.classList.remove('streaming', 'novel');
       li.classList.add('idle');
       continue;
     }
@@ -328,6 +354,13 @@ function updateListText(now) {
     const v = idle ? null : speedOf(tr);
     setText(speed, v === null ? '—' : `${num(v, 2)} m/s`);
     setText(model, tr.model ? `model v${tr.model}` : '');
+    setText(sigma, tr.sigma > 0 ? `±${sigmaText(tr.sigma)}` : '');
+    // Novel: the posture change is unlike the model's training (a tooltip says how unlike).
+    li.classList.toggle('novel', tr.novel);
+    const tip = tr.novel
+      ? `Novel posture change (novelty ${num(tr.novelty, 2)}): less trustworthy than ±${sigmaText(tr.sigma)} says`
+      : 'Click to follow';
+    if (li.title !== tip) li.title = tip;
   }
   if (countNode) {
     setText(countNode, `${streaming} streaming · ${tracks.size} with positions`);
@@ -349,12 +382,18 @@ function draw() {
   for (const tr of tracks.values()) {
     view.trail(tr.trail, tr.colour, { headX: tr.x, headY: tr.y });
   }
+  // Halos under every marker; what was drawn goes to the probe (for the browser tests).
+  for (const tr of tracks.values()) {
+    const h = view.halo(tr.x, tr.y, tr.sigma, tr.cov, tr.colour, { alpha: isIdle(tr, wall) ? 0.08 : 0.16 });
+    const m = markers[tr.id];
+    if (m) m.halo = h ? { seq: tr.seq, sigma_m: tr.sigma, scale: view.scale, ...h } : { seq: tr.seq, sigma_m: tr.sigma, scale: view.scale, rPx: 0 };
+  }
   for (const tr of tracks.values()) {
     if (tr.id === following) continue;
-    view.marker(tr.x, tr.y, tr.heading, tr.colour, nameOf(tr.id), { alpha: isIdle(tr, wall) ? 0.55 : 1 });
+    view.marker(tr.x, tr.y, tr.heading, tr.colour, labelOf(tr), { alpha: isIdle(tr, wall) ? 0.55 : 1, novel: tr.novel });
   }
   const f = following !== null ? tracks.get(following) : null;
-  if (f) view.marker(f.x, f.y, f.heading, f.colour, nameOf(f.id), { highlight: true });
+  if (f) view.marker(f.x, f.y, f.heading, f.colour, labelOf(f), { highlight: true, novel: f.novel });
   if (!tracks.size) view.note('No positions yet: they appear here as soon as a gateway streams.');
   view.end();
   // Full-precision positions on the list items.

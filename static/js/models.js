@@ -1,5 +1,5 @@
-// Models (#/models): a subject's model versions with their training summary and parameters, which
-// one is active (and activating another), and a training form that queues a job and follows its
+// Models (#/models): a subject's model versions with their method, training summary and
+// parameters, which one is active (and activating another), and a training form that queues a job and follows its
 // progress.
 
 import { api } from './api.js';
@@ -55,6 +55,7 @@ function row(subjectId, m) {
     'tr',
     { dataset: { version: m.version }, class: m.active ? 'active-row' : null },
     el('td', { class: 'num' }, `v${m.version}`),
+    el('td', { class: 'method', dataset: { method: m.method || 'manifold' } }, m.method || 'manifold'),
     el('td', {}, dateTime(m.created_at)),
     el('td', {}, (m.session_ids || []).map((id) => `#${id}`).join(', ')),
     el('td', { class: 'num' }, s.points ?? '—'),
@@ -92,7 +93,7 @@ async function refresh() {
   const id = Number($.subject.value);
   const seq = ++loadSeq;
   if (!id) {
-    $.tbody.replaceChildren(el('tr', {}, el('td', { colspan: 9, class: 'empty' }, 'No subject.')));
+    $.tbody.replaceChildren(el('tr', {}, el('td', { colspan: 10, class: 'empty' }, 'No subject.')));
     $.sessions.replaceChildren();
     return;
   }
@@ -105,7 +106,7 @@ async function refresh() {
     if (seq !== loadSeq) return;
     const rows = (models || []).slice().reverse().map((m) => row(id, m));
     if (!rows.length) {
-      rows.push(el('tr', {}, el('td', { colspan: 9, class: 'empty' }, 'No models yet: train one below.')));
+      rows.push(el('tr', {}, el('td', { colspan: 10, class: 'empty' }, 'No models yet: train one below.')));
     }
     $.tbody.replaceChildren(...rows);
     fillSessions(sessions || []);
@@ -189,7 +190,7 @@ async function train(e) {
     say($.error, 'Choose at least one session to train on.', 'error');
     return;
   }
-  const body = { session_ids: ids, features: $.features.value };
+  const body = { session_ids: ids, method: $.method.value, features: $.features.value };
   const seed = $.seed.value.trim();
   if (seed !== '') body.seed = Number(seed);
   const latent = $.latent.value.trim();
@@ -215,6 +216,7 @@ function init() {
     tableError: 'models-error',
     form: 'train-form',
     sessions: 'train-sessions',
+    method: 'train-method',
     features: 'train-features',
     seed: 'train-seed',
     latent: 'train-latent-dim',

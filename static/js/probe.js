@@ -1,10 +1,16 @@
 // window.posetrack: what the dashboard shows, for the browser tests and for curious operators.
-//   markers: {subjectId: {x, y, z, heading, t, seq}}  the latest estimate applied per subject
+//   markers: {subjectId: {x, y, z, heading, t, seq, sigma_m, cov, novelty, novel, halo}}  the
+//            latest estimate applied per subject; halo is what the last frame drew around it:
+//            {seq, sigma_m, scale (px per metre), rPx (= sigma_m * scale; 0: none drawn), aPx, bPx
+//            (the ellipse's semi-axes), angle}
 //   stats:   {fps, latencyP50Ms, latencyP95Ms, messages, frames, ...}  live view rendering
 //   plots:   {error: {series, points}, trajectory: {series, points}}  once drawn
 //   history: {subjectId, source, jobId, extent, points, total, replayT, playing, x, y}  what the
 //            history floor plan shows (source 'history': stored estimates; 'track': a track
-//            job's result) and the replay; extent is the drawn path's diagonal in metres
+//            job's result) and the replay; extent is the drawn path's diagonal in metres;
+//            novel: the number of novel points, novelIntervals: [[startS, endS], ...] their runs
+//            in sample time (marked on the path and the timeline); sigmaM: the replayed
+//            marker's halo radius in metres
 //   tracks:  {subjectId, results, shownJob}  the track results listed on the history page
 //   trackDownload: {jobId, format, bytes}  the last track result downloaded
 

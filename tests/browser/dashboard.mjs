@@ -12,16 +12,20 @@
 // Checks, stopping at the first failure (exit code 1, a message on stderr):
 //   a. with no token the page asks to sign in; a wrong token is "not valid"      signin.png
 //   b. signed in, the live marker of SUBJECT_ID moves and matches GET .../position
-//      (same seq) within 1 cm; following it works                                  live.png
+//      (same seq) within 1 cm, with the same sigma_m, cov and novel; following it works; the
+//      halo drawn around it has the radius sigma_m (in px: sigma_m times the view's scale) and
+//      its ellipse's semi-axes have that RMS                                          live.png
 //   c. #/evaluations/EVALUATION_ID: one table row per session, the error plot has
 //      2 series with points, the trajectory plot 3                                 evaluation.png
-//   f. the history page loads the subject's track and replays it (marker moves)  history.png
+//   f. the history page loads the subject's track and replays it (marker moves), marking the
+//      runs of novel estimates on the timeline                                     history.png
 //   h. a stored session without positions (one of the subject's, positions stripped, uploaded
 //      as JSON) tracked from the history page: the job finishes, its path is drawn on the
 //      floor plan (as many frames as GET /jobs/{id}/track gives, the same extent), the result
 //      is listed, a CSV download works and GeoJSON without an origin shows the server's error
 //                                                                                  track.png
-//   g. models: a training job from the page finishes, another version activated  models.png
+//   g. models: the method column (manifold for version 1), a hybrid training job from the page
+//      finishes and is listed as hybrid, another version activated                models.png
 //   d. an invalid session upload shows the server's own error message            upload-error.png
 //   e. no request of the page leaves BASE_URL's origin
 // and prints one JSON line {"ok": true, ...}.
@@ -139,7 +143,20 @@ async function main(state) {
   const readMarker = () =>
     page.evaluate((id) => {
       const m = window.posetrack && window.posetrack.markers && window.posetrack.markers[id];
-      return m ? { x: m.x, y: m.y, z: m.z, heading: m.heading, t: m.t, seq: m.seq } : null;
+      return m
+        ? {
+            x: m.x,
+            y: m.y,
+            z: m.z,
+            heading: m.heading,
+            t: m.t,
+            seq: m.seq,
+            sigma_m: m.sigma_m,
+            cov: m.cov,
+            novel: m.novel,
+            halo: m.halo || null,
+          }
+        : null;
     }, subjectId);
   await waitFor(
     page,
@@ -177,6 +194,16 @@ async function main(state) {
         `(${match.position.x}, ${match.position.y})`,
     );
   }
+  // The uncertainty the page holds is the service's, for the same estimate.
+  if (match.marker.sigma_m !== match.position.sigma_m || match.marker.novel !== match.position.novel) {
+    fail(
+      `at seq ${match.position.seq} the page has sigma_m ${match.marker.sigma_m}, novel ${match.marker.novel} ` +
+        `but the service says ${match.position.sigma_m}, ${match.position.novel}`,
+    );
+  }
+  if (JSON.stringify(match.marker.cov) !== JSON.stringify(match.position.cov)) {
+    fail(`at seq ${match.position.seq} the page's cov ${JSON.stringify(match.marker.cov)} is not the service's ${JSON.stringify(match.position.cov)}`);
+  }
   const li = page.locator(`#subject-list li[data-subject-id="${subjectId}"]`);
   if ((await li.count()) !== 1) fail(`#subject-list has no single li[data-subject-id="${subjectId}"]`);
   await li.click();
@@ -192,6 +219,33 @@ async function main(state) {
   const liXY = await li.evaluate((el) => [Number(el.dataset.x), Number(el.dataset.y)]);
   if (!liXY.every(Number.isFinite)) fail('the subject list item has no numeric data-x and data-y');
   await page.waitForTimeout(1500);
+  // The halo of the followed (so on-screen) subject: drawn for the estimate the marker shows,
+  // with the radius sigma_m at the view's scale.
+  const haloAt = await waitFor(
+    page,
+    'no uncertainty halo (sigma_m > 0) drawn for the followed subject (window.posetrack.markers[id].halo)',
+    (id) => {
+      // A stream's first estimate has sigma 0 (its start is known): wait for a later one.
+      const m = window.posetrack.markers[id];
+      return m && m.halo && m.halo.seq === m.seq && m.halo.sigma_m > 0
+        ? { ...m.halo, marker_sigma: m.sigma_m }
+        : null;
+    },
+    subjectId,
+  );
+  if (haloAt.sigma_m !== haloAt.marker_sigma) fail(`the halo's sigma_m is not the marker's: ${JSON.stringify(haloAt)}`);
+  const wantPx = haloAt.sigma_m * haloAt.scale;
+  if (!(Math.abs(haloAt.rPx - wantPx) <= 1e-9 * Math.max(1, wantPx))) {
+    fail(`the halo's radius is ${haloAt.rPx} px, not sigma_m x scale = ${wantPx} px: ${JSON.stringify(haloAt)}`);
+  }
+  // The walk has been tracked for seconds: the model's error model gives a non-zero sigma.
+  if (!(haloAt.sigma_m > 0 && haloAt.rPx > 0)) fail(`no uncertainty halo: ${JSON.stringify(haloAt)}`);
+  {
+    const rms = Math.sqrt((haloAt.aPx ** 2 + haloAt.bPx ** 2) / 2);
+    if (!(Math.abs(rms - wantPx) <= 1e-6 * wantPx)) {
+      fail(`the halo ellipse's semi-axes ${haloAt.aPx}, ${haloAt.bPx} px do not have the RMS ${wantPx} px`);
+    }
+  }
   const stats = await page.evaluate(() => ({ ...window.posetrack.stats }));
   if (!(stats.frames > 0 && stats.messages > 0)) fail(`the live view drew nothing: ${JSON.stringify(stats)}`);
   await page.screenshot({ path: shot('live.png') });
@@ -281,8 +335,23 @@ async function main(state) {
   if (Math.hypot(replayed.x - loaded.x, replayed.y - loaded.y) < 1e-6) {
     fail(`the replay marker did not move: ${JSON.stringify(loaded)} -> ${JSON.stringify(replayed)}`);
   }
+  // Novel runs: as many marks under the slider as intervals, each inside the loaded time range.
+  if (!Array.isArray(replayed.novelIntervals)) fail(`no novelIntervals in window.posetrack.history`);
+  const marks = await page.locator('#replay-novel span').count();
+  if (marks !== replayed.novelIntervals.length) {
+    fail(`${replayed.novelIntervals.length} novel intervals but ${marks} marks under the slider`);
+  }
+  if (replayed.novel > 0 && !replayed.novelIntervals.length) fail(`novel points without an interval: ${JSON.stringify(replayed)}`);
+  if (!(typeof replayed.sigmaM === 'number' && replayed.sigmaM >= 0)) fail(`the replay has no sigma: ${JSON.stringify(replayed)}`);
   await page.screenshot({ path: shot('history.png') });
-  const history = { points: loaded.points, total: loaded.total, replay_t: replayed.replayT };
+  const history = {
+    points: loaded.points,
+    total: loaded.total,
+    replay_t: replayed.replayT,
+    novel: replayed.novel,
+    novel_intervals: replayed.novelIntervals.length,
+    sigma_m: replayed.sigmaM,
+  };
 
   // h. Track the session without positions from the history page.
   await waitFor(
@@ -356,12 +425,15 @@ async function main(state) {
   await waitFor(page, 'the models table does not list version 1', () =>
     document.querySelector('#models-table tr[data-version="1"]'),
   );
+  const method1 = await text(page, '#models-table tr[data-version="1"] td.method');
+  if (method1 !== 'manifold') fail(`the models table shows method ${JSON.stringify(method1)} for version 1, not manifold`);
   await waitFor(page, 'no sessions to train on in #train-sessions', () =>
     document.querySelectorAll('#train-sessions input[name="train-session"]').length >= 2,
   );
   const boxes = page.locator('#train-sessions input[name="train-session"]');
   await boxes.nth(0).check();
   await boxes.nth(1).check();
+  await page.selectOption('#train-method', 'hybrid');
   await page.click('#train-submit');
   await waitFor(
     page,
@@ -373,6 +445,11 @@ async function main(state) {
   await waitFor(page, 'the models table does not list the new version 2', () =>
     document.querySelector('#models-table tr[data-version="2"]'),
   );
+  const method2 = await text(page, '#models-table tr[data-version="2"] td.method');
+  const v2 = await apiCall(base, token, `/subjects/${subjectId}/models/2`);
+  if (method2 !== 'hybrid' || v2.body.method !== 'hybrid') {
+    fail(`version 2, trained as hybrid from the page, shows ${JSON.stringify(method2)} (the API: ${JSON.stringify(v2.body.method)})`);
+  }
   await page.click('#models-table button.activate[data-version="1"]');
   let activeV = null;
   for (let i = 0; i < 50 && activeV !== 1; i++) {
@@ -446,6 +523,7 @@ async function main(state) {
       ok: true,
       requests: requests.length,
       marker: match.marker,
+      halo: haloAt,
       position_seq: match.position.seq,
       position_error_m: Math.hypot(dx, dy),
       live_stats: stats,

@@ -1,6 +1,6 @@
 //! A small JSON Schema checker for `openapi/websocket-messages.schema.json`: the keywords that file
 //! uses (`$ref` to `#/$defs/...`, `oneOf`, `type`, `const`, `enum`, `properties`, `required`,
-//! `additionalProperties: false`, `items`, `minItems`, `maxItems`), enough to keep the documented
+//! `additionalProperties: false`, `items`, `minItems`, `maxItems`, `minimum`), enough to keep the documented
 //! message formats and the service's messages from drifting apart.
 #![allow(dead_code)]
 
@@ -68,6 +68,11 @@ pub fn check(v: &Value, schema: &Value, path: &str) -> Result<(), String> {
         && !e.contains(v)
     {
         return Err(format!("{path}: {v} not in {e:?}"));
+    }
+    if let (Some(min), Some(x)) = (schema.get("minimum").and_then(Value::as_f64), v.as_f64())
+        && x < min
+    {
+        return Err(format!("{path}: {x} is below the minimum {min}"));
     }
     if let Some(obj) = v.as_object() {
         let props = schema.get("properties").and_then(Value::as_object);
