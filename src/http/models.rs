@@ -32,8 +32,9 @@ pub struct TrainRequest {
     /// manifold), `contact` (contact odometry: the pelvis moves by minus the supporting foot's
     /// motion) or `hybrid` (per cluster, a learned blend of the two). `contact` and `hybrid`
     /// need a device on each of the seven lower-body segments (pelvis, lfemur, ltibia, lfoot,
-    /// rfemur, rtibia, rfoot) and segment lengths (the session's or the subject's) in every
-    /// training session; otherwise 422 naming what is missing.
+    /// rfemur, rtibia, rfoot) in every training session, and segment lengths (the first
+    /// session's or the subject's; without them they are fitted from the sessions' optical
+    /// positions); otherwise 422 naming the session and what it lacks.
     #[schema(value_type = Option<MethodDoc>)]
     pub method: Option<Method>,
     /// `euler` (default, the paper's) or `kinematic`.
@@ -234,7 +235,7 @@ impl Job {
     responses((status = 202, body = Job, description = "Queued; poll GET /api/v1/jobs/{id}"),
               (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
               (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
-              (status = 422, body = ErrorBody, description = "A `contact` or `hybrid` model needs what a training session lacks (details.field names the session, details.missing_segments the lower-body segments without a device, details.missing_segment_lengths whether the lengths are missing), or the Idempotency-Key was used with another request"),
+              (status = 422, body = ErrorBody, description = "A `contact` or `hybrid` model needs what a training session lacks (details.field names the session, details.missing_segments the lower-body segments without a device, details.missing_segment_lengths whether no lengths are given and the session has no optical positions to fit them from), or the Idempotency-Key was used with another request"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn train(

@@ -74,6 +74,10 @@ pub struct SessionEvaluation {
     pub double_integration: TrialMetrics,
     /// Intervals the tracker skipped as gaps.
     pub gaps: usize,
+    /// How well the estimates' uncertainty matched their error: the fractions of frames within
+    /// 1 and 2 sigma, and the correlation of the novelty score with the step error.
+    #[schema(value_type = Object)]
+    pub uncertainty: crate::core::metrics::UncertaintyMetrics,
     /// Cumulative-error curves and trajectories, evenly thinned (first and last sample kept).
     pub curves: Curves,
 }
@@ -100,6 +104,12 @@ pub struct EvaluationResult {
     /// Medians, maxima and win counts (as `posetrack eval` prints them).
     #[schema(value_type = Object)]
     pub summary: crate::core::metrics::ProtocolSummary,
+    /// The model's method (`manifold`, `contact` or `hybrid`).
+    #[schema(value_type = String)]
+    pub method: crate::core::model::Method,
+    /// The uncertainty metrics of all sessions' frames together.
+    #[schema(value_type = Object)]
+    pub uncertainty: crate::core::metrics::UncertaintyMetrics,
 }
 
 fn curves(e: &TrialEvaluation, max_points: usize) -> Curves {
@@ -139,12 +149,16 @@ pub fn evaluate(
             manifold: e.manifold_metrics.clone(),
             double_integration: e.baseline_metrics.clone(),
             gaps: e.gaps,
+            uncertainty: e.uncertainty,
             curves: curves(&e, max_points),
         });
     }
+    let u: Vec<_> = out.iter().map(|s| s.uncertainty).collect();
     Ok(EvaluationResult {
         sessions: out,
         summary: summarize(&pairs),
+        method: model.params.method,
+        uncertainty: crate::core::metrics::UncertaintyMetrics::pooled(&u),
     })
 }
 
