@@ -8,7 +8,6 @@
 //! ```
 
 use criterion::{Criterion, Throughput, criterion_group};
-use nalgebra::Vector3;
 use posetrack::core::zupt::{ImuSample, ZuptFilter, ZuptParams, track_foot};
 use posetrack::formats::xio::read_gait_tracking_csv;
 use std::hint::black_box;
@@ -21,15 +20,7 @@ fn samples() -> Vec<ImuSample> {
     let path = dir.join("imu/xio_gait_tracking/short_walk.csv");
     let rec = read_gait_tracking_csv(&path, None)
         .unwrap_or_else(|e| panic!("{}: {e} (set POSETRACK_DATA)", path.display()));
-    let (g, f) = (rec.gyro.unwrap(), rec.accel.unwrap());
-    g.t.iter()
-        .zip(g.v.iter().zip(&f.v))
-        .map(|(&t, (w, a))| ImuSample {
-            t,
-            gyro: Vector3::from(*w),
-            accel: Vector3::from(*a),
-        })
-        .collect()
+    rec.inertial_samples().unwrap()
 }
 
 fn bench_zupt(c: &mut Criterion) {

@@ -14,7 +14,6 @@ use nalgebra::Vector3;
 use posetrack::core::zupt::{
     FootTrack, ImuSample, ZuptFilter, ZuptParams, detect_stance, track_foot,
 };
-use posetrack::formats::recording::ImuRecording;
 use posetrack::formats::xio::{read_gait_tracking_csv, read_ximu3_recording};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -40,22 +39,12 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-fn samples_of(rec: &ImuRecording) -> Vec<ImuSample> {
-    let (g, f) = (rec.gyro.as_ref().unwrap(), rec.accel.as_ref().unwrap());
-    assert_eq!(g.t, f.t, "{}: gyro and accel share their rows", rec.name);
-    g.t.iter()
-        .zip(g.v.iter().zip(&f.v))
-        .map(|(&t, (w, a))| ImuSample {
-            t,
-            gyro: Vector3::from(*w),
-            accel: Vector3::from(*a),
-        })
-        .collect()
-}
-
 fn gait(name: &str) -> Vec<ImuSample> {
     let path = common::data_file(&format!("imu/xio_gait_tracking/{name}"));
-    samples_of(&read_gait_tracking_csv(&path, None).unwrap())
+    read_gait_tracking_csv(&path, None)
+        .unwrap()
+        .inertial_samples()
+        .unwrap()
 }
 
 /// The causal filter (`step`, its own detector) over the samples: the final position.
@@ -136,7 +125,7 @@ fn imu_mocap_foot_units_walk_and_stand() {
         .collect();
     assert_eq!(feet.len(), 2, "left and right foot units");
     for unit in feet {
-        let s = samples_of(unit);
+        let s = unit.inertial_samples().unwrap();
         let params = ZuptParams::for_rate(50.0);
         let track = track_foot(&s, &params).unwrap();
         let causal = causal_end(&s, &params);

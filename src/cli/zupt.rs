@@ -11,7 +11,6 @@ use crate::formats::xio::{
     XioKind, detect, read_gait_tracking_csv, read_ximu3_recording, read_ximu3_unit,
 };
 use clap::Args;
-use nalgebra::Vector3;
 use std::error::Error;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -43,7 +42,9 @@ pub fn run(a: ZuptArgs) -> Result<(), Box<dyn Error>> {
     }
     let mut csv = String::from("recording,t_s,x_m,y_m,z_m,stance,sigma_h_m\n");
     for (label, rec) in &recordings {
-        let samples = samples_of(rec).map_err(|e| format!("{label}: {e}"))?;
+        let samples = rec
+            .inertial_samples()
+            .map_err(|e| format!("{label}: {e}"))?;
         let rate = median_rate(&samples);
         let params = ZuptParams::for_rate(rate);
         let track = track_foot(&samples, &params).map_err(|e| format!("{label}: {e}"))?;
@@ -95,26 +96,6 @@ fn read_foot_units(
         )
         .into()),
     }
-}
-
-/// The recording's gyroscope and accelerometer as one sample sequence (both are read from the
-/// same rows, so they share their timestamps; anything else is refused).
-fn samples_of(rec: &ImuRecording) -> Result<Vec<ImuSample>, String> {
-    let (Some(g), Some(f)) = (&rec.gyro, &rec.accel) else {
-        return Err("no gyroscope and accelerometer samples (Inertial.csv)".into());
-    };
-    if g.t != f.t {
-        return Err("gyroscope and accelerometer timestamps differ".into());
-    }
-    Ok(g.t
-        .iter()
-        .zip(g.v.iter().zip(&f.v))
-        .map(|(&t, (w, a))| ImuSample {
-            t,
-            gyro: Vector3::from(*w),
-            accel: Vector3::from(*a),
-        })
-        .collect())
 }
 
 /// The median sample rate (Hz), from the median interval; 0 with fewer than two samples.

@@ -126,9 +126,13 @@ impl ContactSpec {
     /// The four foot points relative to the pelvis, world-oriented, metres.
     #[inline]
     pub fn points(&self, q: &[UnitQuaternion<f64>; 7]) -> [Vector3<f64>; 4] {
-        let l = &self.lengths;
-        let w = [l.hip_width, l.thigh, l.shank, l.foot];
-        Self::basis(q).map(|b| b[0] * w[0] + b[1] * w[1] + b[2] * w[2] + b[3] * w[3])
+        self.points_of(&Self::basis(q))
+    }
+
+    /// The four foot points of a [`PointBasis`] with this spec's lengths.
+    #[inline]
+    pub fn points_of(&self, basis: &PointBasis) -> [Vector3<f64>; 4] {
+        basis.map(|b| cols_times(&b, &self.lengths))
     }
 }
 
@@ -244,7 +248,7 @@ pub fn fit_segment_lengths(
             for f in &s.frames {
                 let q = spec.rotations(&f.orientations, &s.devices);
                 let b = ContactSpec::basis(&q);
-                let pts = spec.points(&q);
+                let pts = spec.points_of(&b);
                 let p = f.position?;
                 if let Some((pb, ppts, pp, pt)) = &prev
                     && f.t - pt <= max_gap_s

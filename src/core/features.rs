@@ -142,13 +142,12 @@ impl FeatureSpec {
         let (kinematic_devices, segment_lengths) = match encoding {
             FeatureEncoding::Euler => (None, None),
             FeatureEncoding::Kinematic => {
-                let mut idx = [0usize; 7];
-                for (slot, (role, names)) in idx.iter_mut().zip(KINEMATIC_SEGMENTS) {
-                    *slot = names
-                        .iter()
-                        .find_map(|n| session.device_on_segment(n))
-                        .ok_or_else(|| FeatureError::MissingSegment(role.to_string()))?;
-                }
+                let idx = super::contact::leg_devices(&session.devices).map_err(|e| match e {
+                    super::contact::ContactError::MissingSegment(role) => {
+                        FeatureError::MissingSegment(role)
+                    }
+                    other => FeatureError::DeviceMismatch(other.to_string()),
+                })?;
                 let lengths = session
                     .segment_lengths
                     .ok_or(FeatureError::MissingSegmentLengths)?;

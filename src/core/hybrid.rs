@@ -174,19 +174,29 @@ fn intervals(
         planted: Vec::new(),
     };
     for (si, s) in sessions.iter().enumerate() {
-        // World positions of the four points on every frame (optical pelvis plus the points).
-        let world: Vec<[Vector3<f64>; 4]> = match contact {
+        let hd = s.heading_device_index().expect("validated");
+        // The four points (pelvis-relative) and the heading device's yaw on every frame, and the
+        // points' world positions (optical pelvis plus the points).
+        let raw: Vec<([Vector3<f64>; 4], f64)> = match contact {
             Some(c) => s
                 .frames
                 .iter()
                 .map(|f| {
-                    let p = f.position.map_or(Vector3::zeros(), Vector3::from);
-                    c.points(&c.rotations(&f.orientations, &s.devices))
-                        .map(|q| q + p)
+                    let q = c.rotations(&f.orientations, &s.devices);
+                    let yaw = device_yaw(&q, c, &f.orientations, hd, &s.devices);
+                    (c.points(&q), yaw)
                 })
                 .collect(),
             None => Vec::new(),
         };
+        let world: Vec<[Vector3<f64>; 4]> = raw
+            .iter()
+            .zip(&s.frames)
+            .map(|((pts, _), f)| {
+                let p = f.position.map_or(Vector3::zeros(), Vector3::from);
+                pts.map(|q| q + p)
+            })
+            .collect();
         let planted_at = |k: usize| -> bool {
             if world.is_empty() {
                 return false;
@@ -195,19 +205,14 @@ fn intervals(
             let b = (k + PLANTED_SPAN).min(world.len() - 1);
             (0..4).any(|i| (world[b][i] - world[a][i]).norm() < PLANTED_M)
         };
-        let hd = s.heading_device_index().expect("validated");
         let mut support = None;
         let mut prev: Option<([Vector3<f64>; 4], f64)> = None;
         let mut prev_t = f64::NAN;
         for (k, f) in s.frames.iter().enumerate() {
             let keep = k > 0 && f.t - prev_t <= max_gap_s;
-            let cur = contact.map(|c| {
-                let q = c.rotations(&f.orientations, &s.devices);
-                let yaw = f.orientations[hd]
-                    .to_quaternion(&s.devices[hd].euler)
-                    .map_or(0.0, |q| heading_of(&q));
+            let cur = raw.get(k).map(|&(pts, yaw)| {
                 let before = prev.as_ref().filter(|_| keep).map(|p| &p.0);
-                (super::contact::smooth_points(before, c.points(&q)), yaw)
+                (super::contact::smooth_points(before, pts), yaw)
             });
             if k > 0 {
                 let dt = f.t - prev_t;
@@ -236,6 +241,26 @@ fn intervals(
         }
     }
     out
+}
+
+/// The yaw of the heading device in the devices' own frame: from the pelvis rotation `q[0]`
+/// already converted when the heading device is the pelvis device (the usual set-up), else
+/// converted from its orientation.
+#[inline]
+pub fn device_yaw(
+    q: &[nalgebra::UnitQuaternion<f64>; 7],
+    contact: &ContactSpec,
+    orientations: &[super::session::Orientation],
+    heading_device: usize,
+    devices: &[super::session::Device],
+) -> f64 {
+    let hd = heading_device;
+    if hd == contact.devices[0] {
+        return heading_of(&q[0]);
+    }
+    orientations[hd]
+        .to_quaternion(&devices[hd].euler)
+        .map_or(0.0, |q| heading_of(&q))
 }
 
 /// A world-oriented displacement over `dt` as a body-frame velocity (rotated by minus `yaw`).

@@ -11,7 +11,7 @@
 use super::contact::{ContactSpec, displacement, next_support};
 use super::features::{FeatureEncoding, FeatureSpec};
 use super::hybrid::{Blend, body_velocity};
-use super::math::{EulerPlan, heading_of, wrap_angle};
+use super::math::{EulerPlan, wrap_angle};
 use super::model::{Method, TranslationModel};
 use super::nn::{NearestIndex, has_avx2};
 use super::session::Orientation;
@@ -448,10 +448,13 @@ impl Tracker {
             // Smoothed after the first sample of a run (not across a gap).
             let keep = self.started && s.t - self.prev_t <= self.max_gap_s;
             c.cur = super::contact::smooth_points(keep.then_some(&c.prev), raw);
-            let hd = self.spec.heading_device;
-            c.cur_yaw = s.orientations[hd]
-                .to_quaternion(&self.spec.devices[hd].euler)
-                .map_or(0.0, |q| heading_of(&q));
+            c.cur_yaw = super::hybrid::device_yaw(
+                &q,
+                &c.spec,
+                s.orientations,
+                self.spec.heading_device,
+                &self.spec.devices,
+            );
         }
         let mut est = Estimate {
             t: s.t,

@@ -88,6 +88,27 @@ pub struct ImuRecording {
 }
 
 impl ImuRecording {
+    /// The gyroscope and accelerometer as one sample sequence for the foot-mounted filter
+    /// ([`crate::core::zupt`]): both are read from the same rows, so they share their timestamps;
+    /// anything else is refused.
+    pub fn inertial_samples(&self) -> Result<Vec<crate::core::zupt::ImuSample>, String> {
+        let (Some(g), Some(f)) = (&self.gyro, &self.accel) else {
+            return Err("no gyroscope and accelerometer samples (Inertial.csv)".into());
+        };
+        if g.t != f.t {
+            return Err("gyroscope and accelerometer timestamps differ".into());
+        }
+        Ok(g.t
+            .iter()
+            .zip(g.v.iter().zip(&f.v))
+            .map(|(&t, (w, a))| crate::core::zupt::ImuSample {
+                t,
+                gyro: nalgebra::Vector3::from(*w),
+                accel: nalgebra::Vector3::from(*a),
+            })
+            .collect())
+    }
+
     /// A recording with a name and nothing else.
     pub fn named(name: impl Into<String>) -> ImuRecording {
         ImuRecording {
