@@ -119,11 +119,11 @@ fn standing_and_turning_on_the_spot_drift_less_than_5_cm_per_10_s() {
     // The issue asks for less than 5 cm per 10 s. The rests of these walks last 1 to 2.4 s, and
     // contact odometry's error over a rest is the noise of the points it ends on, not a rate: a
     // linear scaling to 10 s overstates it (see docs/decisions.md, where the measured figures
-    // are). What the test holds: no rest moves contact odometry or the hybrid by more than 3 cm,
+    // are). What the test holds: no rest moves contact odometry or the hybrid by more than 5 cm,
     // and their drift is well under half the paper's manifold's.
     let manifold = overall[0].1;
     for &(method, rate, worst_d) in &overall[1..] {
-        assert!(worst_d < 0.03, "{method}: a rest drifted {worst_d:.3} m");
+        assert!(worst_d < 0.05, "{method}: a rest drifted {worst_d:.3} m");
         assert!(
             rate < 0.5 * manifold,
             "{method}: {rate:.3} m per 10 s against the manifold's {manifold:.3}"

@@ -136,42 +136,44 @@ impl ContactSpec {
     }
 }
 
-/// The weight of a new sample in the foot points' exponential smoothing (1: none). The `mems`
-/// preset's orientation noise is white, 0.5 degrees a sample on each angle: about 8 mm on a foot
-/// point, so every change of support adds a centimetre of noise that does not telescope away;
-/// smoothing with weight `a` leaves `sqrt(a / (2 - a))` of it (0.42 for 0.3) at a lag of
-/// `(1 - a) / a` samples (2.3, 78 ms at 30 Hz), and the lag cancels over a stance like the rest.
-/// Measured on protocol L (mems, seed 0, euler features), median / max PDE and final-error wins
-/// over the manifold: 1 (none): contact 0.36 / 1.70 %, hybrid 0.39 / 1.70 %, 7 of 8; 0.5: 0.27 /
-/// 1.03 % and 0.25 / 1.03 %, 7 of 8; 0.3: 0.35 / 0.78 % and 0.32 / 0.78 %, 8 of 8. Chosen among
-/// these three on the test walks themselves (S16's clips are too short to show drift): a choice
-/// to revisit on a held-out set.
-pub const POINT_SMOOTHING: f64 = 0.3;
+/// The weight of a new sample in the exponential smoothing of the foot points' heights, which
+/// choose the support (1: none). The displacement itself is taken from the raw points: smoothing
+/// them (tried with 0.3) lags every stance by `(1 - a) / a` samples and shortened S16's walks by 8
+/// to 15 % (forward kinematics of the captures: the stride ratio of contact odometry to the
+/// optical path on 16_21, 0.93 raw, 0.79 smoothed). The heights need it: standing, the four points
+/// lie within the `mems` noise of each other (0.5 degrees on a 0.9 m leg: about 8 mm), the raw
+/// lowest changes nearly every sample, and each change adds two samples' noise that does not
+/// telescope away; smoothed with weight `a` the noise is `sqrt(a / (2 - a))` of it (0.42 for 0.3).
+pub const SUPPORT_SMOOTHING: f64 = 0.3;
 
-/// The foot points after smoothing `raw` with the previous smoothed points (none: `raw`).
+/// The heights of `points` smoothed with the previous smoothed heights (none: the raw heights).
 #[inline]
-pub fn smooth_points(
-    prev: Option<&[Vector3<f64>; 4]>,
-    raw: [Vector3<f64>; 4],
-) -> [Vector3<f64>; 4] {
-    let a = POINT_SMOOTHING;
+pub fn support_heights(prev: Option<&[f64; 4]>, points: &[Vector3<f64>; 4]) -> [f64; 4] {
+    let a = SUPPORT_SMOOTHING;
     match prev {
-        Some(p) if a < 1.0 => [0, 1, 2, 3].map(|i| p[i] + (raw[i] - p[i]) * a),
-        _ => raw,
+        Some(p) => [0, 1, 2, 3].map(|i| p[i] + (points[i].z - p[i]) * a),
+        None => points.map(|p| p.z),
     }
 }
 
-/// The supporting point's hysteresis: the next support after seeing `points`, from `current`.
+/// The raw heights of `points`.
 #[inline]
-pub fn next_support(current: Option<usize>, points: &[Vector3<f64>; 4], margin: f64) -> usize {
+pub fn heights(points: &[Vector3<f64>; 4]) -> [f64; 4] {
+    points.map(|p| p.z)
+}
+
+/// The supporting point's hysteresis: the next support after seeing points of `heights`, from
+/// `current`.
+#[inline]
+pub fn next_support(current: Option<usize>, heights: &[f64; 4], margin: f64) -> usize {
     let mut low = 0;
     for i in 1..4 {
-        if points[i].z < points[low].z {
+        if heights[i] < heights[low] {
             low = i;
         }
     }
     match current {
-        Some(s) if points[low].z > points[s].z - margin => s,
+        Some(s) if heights[low] > heights[s] - margin => s,
         _ => low,
     }
 }
@@ -254,13 +256,13 @@ pub fn fit_segment_lengths(
                     && f.t - pt <= max_gap_s
                 {
                     total += 1;
-                    let sup = support.unwrap_or_else(|| next_support(None, ppts, 0.0));
+                    let sup = support.unwrap_or_else(|| next_support(None, &heights(ppts), 0.0));
                     // Optical displacement = sum_l L_l (u_l(prev) - u_l(cur)).
                     let cols = [0, 1, 2, 3].map(|l| pb[sup][l] - b[sup][l]);
                     let y = Vector3::new(p[0] - pp[0], p[1] - pp[1], p[2] - pp[2]);
                     rows.push((cols, y));
                 }
-                support = Some(next_support(support, &pts, spec.switch_margin_m));
+                support = Some(next_support(support, &heights(&pts), spec.switch_margin_m));
                 prev = Some((b, pts, p, f.t));
             }
         }
@@ -374,7 +376,7 @@ mod tests {
         assert!((p0[0].y - 0.1).abs() < 1e-12);
         // The toe is the ankle plus the level foot, 0.1 m forward.
         assert!((p0[1] - p0[0] - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-12);
-        let sup = next_support(None, &p0, DEFAULT_SWITCH_MARGIN_M);
+        let sup = next_support(None, &heights(&p0), DEFAULT_SWITCH_MARGIN_M);
         assert!(sup == 0 || sup == 1, "a left point carries: {sup}");
         let d = displacement(&p0, &p1, sup);
         assert!((d.x - 2.0 * leg * a.sin()).abs() < 1e-12, "{d}");
@@ -387,7 +389,11 @@ mod tests {
         for k in 1..=n {
             let cur = s.points(&pose(-a + 2.0 * a * k as f64 / n as f64));
             total += displacement(&prev, &cur, support.unwrap());
-            support = Some(next_support(support, &cur, DEFAULT_SWITCH_MARGIN_M));
+            support = Some(next_support(
+                support,
+                &heights(&cur),
+                DEFAULT_SWITCH_MARGIN_M,
+            ));
             prev = cur;
         }
         assert!((total.x - 2.0 * leg * a.sin()).abs() < 1e-12, "{total}");
@@ -398,14 +404,14 @@ mod tests {
     #[test]
     fn the_support_switches_only_past_the_margin() {
         let at = |z: [f64; 4]| z.map(|z| Vector3::new(0.0, 0.0, z));
-        let s = next_support(None, &at([-0.9, -0.9, -0.9, -0.9]), 0.02);
+        let s = next_support(None, &heights(&at([-0.9, -0.9, -0.9, -0.9])), 0.02);
         assert_eq!(s, 0);
         assert_eq!(
-            next_support(Some(0), &at([-0.9, -0.9, -0.915, -0.9]), 0.02),
+            next_support(Some(0), &heights(&at([-0.9, -0.9, -0.915, -0.9])), 0.02),
             0
         );
         assert_eq!(
-            next_support(Some(0), &at([-0.9, -0.9, -0.925, -0.9]), 0.02),
+            next_support(Some(0), &heights(&at([-0.9, -0.9, -0.925, -0.9])), 0.02),
             2
         );
     }
@@ -450,7 +456,7 @@ mod tests {
                 let sup = support.unwrap();
                 pos += displacement(&p, &pts, sup);
             }
-            support = Some(next_support(support, &pts, s.switch_margin_m));
+            support = Some(next_support(support, &heights(&pts), s.switch_margin_m));
             prev = Some(pts);
             session.frames.push(crate::core::session::Frame {
                 t,

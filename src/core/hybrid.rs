@@ -33,7 +33,7 @@
 
 use super::contact::{
     ContactError, ContactSpec, LengthFit, NOMINAL_LENGTHS, displacement, fit_segment_lengths,
-    leg_devices, next_support,
+    heights, leg_devices, next_support, support_heights,
 };
 use super::math::heading_of;
 use super::model::{FitError, Method, TrainParams, TrainingPairs, TranslationModel};
@@ -64,11 +64,27 @@ pub const BLEND_PRIOR: f64 = 1e-3;
 /// some noisy "unplanted" intervals should not hand a third of its translation to the manifold.
 pub const STANCE_CLUSTER: f64 = 0.5;
 
-/// Whether the hybrid learns a contact gain per axis (see [`fit_blends`]). Off: on protocol L
-/// (mems, seed 0) the gains learned on S16 (x 1.06, y 0.99, z 0.33) raised the median PDE from
-/// 0.73 to 1.15 %; with the subject's true lengths contact odometry needs no scaling, and where
-/// the lengths are fitted the fit is that correction.
-pub const LEARN_CONTACT_GAIN: bool = false;
+/// The windows over which the blends are fitted by least squares ([`stack_blends`]), seconds:
+/// two strides. Drift is what a blend must avoid, and a bias shows over a window as the sum of its
+/// intervals' errors; over one stride the manifold's held-out error is as small as contact
+/// odometry's noise, and S16's clips (1.7 to 4.9 s) leave few longer windows. See
+/// [`STACK_PRIOR`] for the measured grid.
+pub const STACK_WINDOW_S: f64 = 2.0;
+
+/// The pull of the fitted blends towards the planted-fraction blends ([`fit_blends`]), as a
+/// fraction of the normal matrix's mean diagonal: weak, so the runs' clusters can hand their
+/// flight to the manifold. Measured with [`STACK_WINDOW_S`] (mems, seed 0, median / max PDE, B
+/// with kinematic features, L with euler):
+///
+/// | window | prior | B | L |
+/// |---|---|---|---|
+/// | 1 s | 0.1 / 1 / 10 | 2.84 / 18.57, 2.61 / 18.40, 2.72 / 19.69 | 0.89 / 1.36, 0.89 / 1.15, 0.86 / 1.17 |
+/// | 2 s | 0.1 / 1 / 10 | **2.67 / 14.54**, 2.37 / 17.39, 2.87 / 19.73 | **0.82 / 1.22**, 0.78 / 0.99, 0.81 / 1.13 |
+/// | 3 s | 0.1 / 1 / 10 | 3.52 / 16.07, 2.80 / 18.31, 3.61 / 20.43 | 0.82 / 1.32, 0.76 / 0.99, 0.78 / 1.11 |
+///
+/// Chosen on B (cross-validation on the training subject): the only cell within B's 15 %
+/// maximum. L, seen too, has no cell within its 0.75 % median.
+pub const STACK_PRIOR: f64 = 0.1;
 
 /// Pseudo-counts of planted intervals added to every cluster's trust (a cluster with few points
 /// trusts the contact).
@@ -207,13 +223,14 @@ fn intervals(
         };
         let mut support = None;
         let mut prev: Option<([Vector3<f64>; 4], f64)> = None;
+        let mut prev_h: Option<[f64; 4]> = None;
         let mut prev_t = f64::NAN;
         for (k, f) in s.frames.iter().enumerate() {
             let keep = k > 0 && f.t - prev_t <= max_gap_s;
-            let cur = raw.get(k).map(|&(pts, yaw)| {
-                let before = prev.as_ref().filter(|_| keep).map(|p| &p.0);
-                (super::contact::smooth_points(before, pts), yaw)
-            });
+            let cur = raw.get(k).copied();
+            let cur_h = cur
+                .as_ref()
+                .map(|(pts, _)| support_heights(prev_h.as_ref().filter(|_| keep), pts));
             if k > 0 {
                 let dt = f.t - prev_t;
                 if dt > max_gap_s {
@@ -223,8 +240,13 @@ fn intervals(
                     out.planted.push(planted_at(k));
                     let v = match (&prev, &cur, contact) {
                         (Some((pp, yaw)), Some((cp, _)), Some(c)) => {
-                            let sup = support
-                                .unwrap_or_else(|| next_support(None, pp, c.switch_margin_m));
+                            let sup = support.unwrap_or_else(|| {
+                                next_support(
+                                    None,
+                                    &prev_h.unwrap_or(heights(pp)),
+                                    c.switch_margin_m,
+                                )
+                            });
                             let d = displacement(pp, cp, sup);
                             body_velocity(d, *yaw, dt)
                         }
@@ -233,10 +255,11 @@ fn intervals(
                     out.contact.push(v);
                 }
             }
-            if let (Some((cp, _)), Some(c)) = (&cur, contact) {
-                support = Some(next_support(support, cp, c.switch_margin_m));
+            if let (Some(h), Some(c)) = (&cur_h, contact) {
+                support = Some(next_support(support, h, c.switch_margin_m));
             }
             prev = cur;
+            prev_h = cur_h;
             prev_t = f.t;
         }
     }
@@ -477,38 +500,39 @@ pub fn complete(
 /// Sliding windows of about [`CORRELATION_WINDOW_S`] within sessions (one starting at every
 /// interval; those shorter than half the span at a session's end are left out), as index ranges.
 fn windows(dt: &[f64], session_of: &[usize]) -> Vec<std::ops::Range<usize>> {
+    windows_of(dt, session_of, CORRELATION_WINDOW_S)
+}
+
+/// Every window of `win` seconds within one session, one starting at each interval (those cut
+/// short by the session's end kept from half the span).
+fn windows_of(dt: &[f64], session_of: &[usize], win: f64) -> Vec<std::ops::Range<usize>> {
     let n = dt.len();
     let mut out = Vec::with_capacity(n);
     for start in 0..n {
         let (mut span, mut r) = (0.0, start);
-        while r < n && session_of[r] == session_of[start] && span < CORRELATION_WINDOW_S {
+        while r < n && session_of[r] == session_of[start] && span < win {
             span += dt[r];
             r += 1;
         }
-        if span >= 0.5 * CORRELATION_WINDOW_S {
+        if span >= 0.5 * win {
             out.push(start..r);
         }
     }
     out
 }
 
-/// The blends. The blend of cluster `c` is `v = w_c g v_contact + (1 - w_c) v_manifold`: one
-/// trust `w_c` in `[0, 1]` per cluster, shared by the axes, and (when [`LEARN_CONTACT_GAIN`]) one
-/// contact gain `g` per axis for the subject.
-///
-/// The trust is how often a foot is planted in that kind of motion: the fraction of the
-/// cluster's training intervals with a planted point ([`PLANTED_M`], measured on the optical
-/// positions), with [`TRUST_PRIOR`] pseudo-counts towards 1, and 1 for a stance cluster
-/// ([`STANCE_CLUSTER`]). Where no foot is planted (a run's flight) contact odometry reports the
-/// swing of the lowest foot and the manifold takes over. Least squares of the trusts on the
-/// training errors was tried first (per interval, then over 1 s windows, with priors from 1e-3 to
-/// 1): it trusted the manifold in half the walking clusters, because on S16's short clips the
-/// held-out manifold's 1 s error is as small as contact odometry's noise, while its bias is what
-/// drifts over a long walk (protocol L, mems, seed 0: median PDE 1.2 to 1.6 %, against 0.64 %
-/// with the planted fraction).
-///
-/// The gain, fitted over windows of [`CORRELATION_WINDOW_S`] whose intervals are all planted:
-/// `y - (1 - w) v_m = g (w v_c)`, pulled to 1 with a weight of [`BLEND_PRIOR`].
+/// The blends, in two stages. First a prior blend per cluster, `v = w_c g v_contact + (1 - w_c)
+/// v_manifold`: the trust `w_c` is how often a foot is planted in that kind of motion (the
+/// fraction of the cluster's training intervals with a planted point, [`PLANTED_M`], measured on
+/// the optical positions, with [`TRUST_PRIOR`] pseudo-counts towards 1, and 1 for a stance cluster,
+/// [`STANCE_CLUSTER`]); the gain `g`, one per axis for the subject, is the correction contact
+/// odometry needs (the foot rolls over the ground ahead of the ankle and toe joints, so the
+/// joints of a planted foot under-report the stride: 5 to 6 % on the straight walks of S16 and
+/// of L alike, by forward kinematics of the captures with their exact skeleton), fitted over
+/// windows of [`CORRELATION_WINDOW_S`] whose intervals are all planted, `y - (1 - w) v_m = g (w
+/// v_c)`, pulled to 1 with a weight of [`BLEND_PRIOR`]. Then [`stack_blends`] fits the weights to
+/// the training windows, pulled towards that prior: where no foot is planted (a run's flight)
+/// contact odometry reports the swing of the lowest foot, and the manifold takes over.
 #[allow(clippy::too_many_arguments)]
 fn fit_blends(
     k: usize,
@@ -550,15 +574,85 @@ fn fit_blends(
             sxy += x * y;
         }
         let lambda = BLEND_PRIOR * sxx;
-        if LEARN_CONTACT_GAIN && sxx > 0.0 && sxx.is_finite() {
+        if sxx > 0.0 && sxx.is_finite() {
             *g = (sxy + lambda) / (sxx + lambda);
         }
     }
-    trust
+    let base: Vec<Blend> = trust
         .iter()
         .map(|&w| Blend {
             contact: gain.map(|g| w * g),
             manifold: [1.0 - w; 3],
+        })
+        .collect();
+    let wins = windows_of(dt, session_of, STACK_WINDOW_S);
+    stack_blends(base, labels, contact, manifold, truth, dt, &wins)
+}
+
+/// The blends fitted to the training windows: per cluster `c`, one contact weight `a_c` and one
+/// manifold weight `b_c` shared by the horizontal axes, all clusters together by least squares of
+/// each window's summed horizontal displacement, `sum dt y = sum dt (a_c v_contact + b_c
+/// v_manifold)` (a window touches the clusters of its intervals), pulled towards `base` (the
+/// planted-fraction trust times the learned gain) with a weight of [`STACK_PRIOR`] times the mean
+/// diagonal. The vertical weights stay `base`'s. `base` when the system is singular.
+#[allow(clippy::too_many_arguments)]
+fn stack_blends(
+    base: Vec<Blend>,
+    labels: &[usize],
+    contact: &[[f64; 3]],
+    manifold: &[[f64; 3]],
+    truth: &dyn Fn(usize) -> [f64; 3],
+    dt: &[f64],
+    wins: &[std::ops::Range<usize>],
+) -> Vec<Blend> {
+    let k = base.len();
+    let m = 2 * k;
+    let mut ata = nalgebra::DMatrix::<f64>::zeros(m, m);
+    let mut atb = nalgebra::DVector::<f64>::zeros(m);
+    let mut row = vec![0.0f64; m];
+    let mut touched: Vec<usize> = Vec::new();
+    for w in wins {
+        for a in 0..2 {
+            touched.clear();
+            let mut y = 0.0;
+            for r in w.clone() {
+                let c = labels[r];
+                if !touched.contains(&c) {
+                    touched.push(c);
+                    row[c] = 0.0;
+                    row[k + c] = 0.0;
+                }
+                row[c] += dt[r] * contact[r][a];
+                row[k + c] += dt[r] * manifold[r][a];
+                y += dt[r] * truth(r)[a];
+            }
+            for &c1 in &touched {
+                for &c2 in &touched {
+                    ata[(c1, c2)] += row[c1] * row[c2];
+                    ata[(c1, k + c2)] += row[c1] * row[k + c2];
+                    ata[(k + c1, c2)] += row[k + c1] * row[c2];
+                    ata[(k + c1, k + c2)] += row[k + c1] * row[k + c2];
+                }
+                atb[c1] += row[c1] * y;
+                atb[k + c1] += row[k + c1] * y;
+            }
+        }
+    }
+    let mean_diag = (0..m).map(|i| ata[(i, i)]).sum::<f64>() / m as f64;
+    let lambda = STACK_PRIOR * mean_diag;
+    for c in 0..k {
+        ata[(c, c)] += lambda;
+        ata[(k + c, k + c)] += lambda;
+        atb[c] += lambda * base[c].contact[0];
+        atb[k + c] += lambda * base[c].manifold[0];
+    }
+    let Some(u) = ata.cholesky().map(|ch| ch.solve(&atb)) else {
+        return base;
+    };
+    (0..k)
+        .map(|c| Blend {
+            contact: [u[c], u[c], base[c].contact[2]],
+            manifold: [u[k + c], u[k + c], base[c].manifold[2]],
         })
         .collect()
 }

@@ -8,7 +8,7 @@
 //! allocates nothing. A malformed sample is an error that leaves the state untouched, so a stream
 //! can go on.
 
-use super::contact::{ContactSpec, displacement, next_support};
+use super::contact::{ContactSpec, displacement, heights, next_support, support_heights};
 use super::features::{FeatureEncoding, FeatureSpec};
 use super::hybrid::{Blend, body_velocity};
 use super::math::{EulerPlan, wrap_angle};
@@ -147,6 +147,10 @@ pub struct ContactState {
     pub yaw: f64,
     /// The supporting point after the previous sample (an index into the four points).
     pub support: Option<usize>,
+    /// The previous sample's smoothed heights of the four points, which choose the support
+    /// (`contact::SUPPORT_SMOOTHING`); absent in checkpoints of before, then the raw heights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heights: Option<[f64; 4]>,
 }
 
 /// Contact odometry inside a tracker.
@@ -157,6 +161,8 @@ struct ContactRt {
     blend: Vec<Blend>,
     prev: [Vector3<f64>; 4],
     cur: [Vector3<f64>; 4],
+    prev_h: [f64; 4],
+    cur_h: [f64; 4],
     prev_yaw: f64,
     cur_yaw: f64,
     support: Option<usize>,
@@ -264,6 +270,8 @@ impl Tracker {
                 blend: c.blend.clone(),
                 prev: [Vector3::zeros(); 4],
                 cur: [Vector3::zeros(); 4],
+                prev_h: [0.0; 4],
+                cur_h: [0.0; 4],
                 prev_yaw: 0.0,
                 cur_yaw: 0.0,
                 support: None,
@@ -316,6 +324,7 @@ impl Tracker {
                     points: c.prev.map(|p| [p.x, p.y, p.z]),
                     yaw: c.prev_yaw,
                     support: c.support,
+                    heights: Some(c.prev_h),
                 })
             }),
         }
@@ -352,6 +361,7 @@ impl Tracker {
             (_, Some(c))
                 if !(c.yaw.is_finite()
                     && c.points.iter().flatten().all(|v| v.is_finite())
+                    && c.heights.is_none_or(|h| h.iter().all(|v| v.is_finite()))
                     && c.support.is_none_or(|i| i < 4)) =>
             {
                 return Err(TrackError::Config("checkpoint: bad contact state".into()));
@@ -360,6 +370,7 @@ impl Tracker {
         }
         if let (Some(rt), Some(c)) = (&mut self.contact, &s.contact) {
             rt.prev = c.points.map(|p| Vector3::new(p[0], p[1], p[2]));
+            rt.prev_h = c.heights.unwrap_or(heights(&rt.prev));
             rt.prev_yaw = c.yaw;
             rt.support = c.support;
         }
@@ -444,10 +455,10 @@ impl Tracker {
         let heading = wrap_angle(raw_heading + self.heading_offset);
         if let Some(c) = &mut self.contact {
             let q = c.spec.rotations(s.orientations, &self.spec.devices);
-            let raw = c.spec.points(&q);
+            c.cur = c.spec.points(&q);
             // Smoothed after the first sample of a run (not across a gap).
             let keep = self.started && s.t - self.prev_t <= self.max_gap_s;
-            c.cur = super::contact::smooth_points(keep.then_some(&c.prev), raw);
+            c.cur_h = support_heights(keep.then_some(&c.prev_h), &c.cur);
             c.cur_yaw = super::hybrid::device_yaw(
                 &q,
                 &c.spec,
@@ -508,8 +519,9 @@ impl Tracker {
             }
         }
         if let Some(c) = &mut self.contact {
-            c.support = Some(next_support(c.support, &c.cur, c.spec.switch_margin_m));
+            c.support = Some(next_support(c.support, &c.cur_h, c.spec.switch_margin_m));
             std::mem::swap(&mut c.prev, &mut c.cur);
+            std::mem::swap(&mut c.prev_h, &mut c.cur_h);
             c.prev_yaw = c.cur_yaw;
         }
         std::mem::swap(&mut self.prev, &mut self.cur);
@@ -716,7 +728,7 @@ impl Tracker {
         };
         let sup = rt
             .support
-            .unwrap_or_else(|| next_support(None, &rt.prev, rt.spec.switch_margin_m));
+            .unwrap_or_else(|| next_support(None, &rt.prev_h, rt.spec.switch_margin_m));
         let vc = body_velocity(displacement(&rt.prev, &rt.cur, sup), rt.prev_yaw, dt);
         match self.method {
             Method::Manifold => self.predict(c),
