@@ -6,13 +6,17 @@
 //! ~60 m long walk; AHRS + an acceleration threshold + linear velocity-drift removal). The bound is
 //! on the horizontal displacement; the 3-D one is printed (see docs/zupt.md for both, and for
 //! x-io's horizontal figures). The x-io IMU-Mocap foot units (50 Hz, no ground truth) are run and
-//! their standing periods checked. `$POSETRACK_DATA`, default `../shared/data`; no test skips.
+//! their standing periods checked. The RTS smoother (`track_foot_smoothed`) is run on the walks:
+//! it ends where the filter ends (a smoother cannot change the last estimate, so the 3-D final
+//! displacement stays above x-io's 82 mm on the short walk; see docs/zupt.md), and holds the
+//! foot still through each stance, where the filter's corrections move it. `$POSETRACK_DATA`,
+//! default `../shared/data`; no test skips.
 
 mod common;
 
 use nalgebra::Vector3;
 use posetrack::core::zupt::{
-    FootTrack, ImuSample, ZuptFilter, ZuptParams, detect_stance, track_foot,
+    FootTrack, ImuSample, ZuptFilter, ZuptParams, detect_stance, track_foot, track_foot_smoothed,
 };
 use posetrack::formats::xio::{read_gait_tracking_csv, read_ximu3_recording};
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -197,4 +201,65 @@ fn offline_and_causal_detectors_agree() {
     let frac = same as f64 / s.len() as f64;
     eprintln!("detectors agree on {:.2} % of samples", 100.0 * frac);
     assert!(frac > 0.97, "{frac}");
+}
+
+/// Mean over a track's stance phases (the alignment's excluded) of how far the foot moved from
+/// each phase's first sample to its last (m).
+fn stance_motion(track: &FootTrack) -> f64 {
+    let phases = track.stance_phases();
+    let moved: Vec<f64> = phases
+        .iter()
+        .skip(1)
+        .map(|r| (track.position[r.end - 1] - track.position[r.start]).norm())
+        .collect();
+    moved.iter().sum::<f64>() / moved.len().max(1) as f64
+}
+
+/// The smoother on both walks. Its filtered track is `track_foot`'s; its last position is the
+/// filter's (the fixed-interval smoother's estimate at the end uses no later data), so its
+/// final displacement, horizontal and 3-D, is the filter's: below x-io's 82 and 421 mm
+/// horizontally, not in 3-D on the short walk (printed, with the distance walked of both). What
+/// it changes is the path: in stance the filter moves the foot while its updates correct the
+/// swing before (the first updates of each stance), the smoother has carried those corrections
+/// back into the swing, so the foot stays put through the stance: on average it moves less than a
+/// fifth as far as the filter's, and under 5 mm. Its horizontal sigma is nowhere above the
+/// filter's. In 3-D the long walk ends below x-io's 421 mm (410.6 mm measured); the short walk
+/// does not end below 82 mm (244.1 mm: the height drift, docs/zupt.md), so nothing is asserted
+/// there.
+#[test]
+fn smoother_ends_with_the_filter_and_holds_the_stances() {
+    for (name, bound, bound_3d) in [
+        ("short_walk.csv", 0.082, None),
+        ("long_walk.csv", 0.421, Some(0.421)),
+    ] {
+        let s = gait(name);
+        let params = ZuptParams::for_rate(400.0);
+        let both = track_foot_smoothed(&s, &params).unwrap();
+        assert_eq!(both.filtered, track_foot(&s, &params).unwrap());
+        let (f, sm) = (&both.filtered, &both.smoothed);
+        assert_eq!(f.position.last(), sm.position.last());
+        assert_eq!(f.stance, sm.stance);
+        assert!(sm.final_displacement_horizontal() < bound);
+        if let Some(b) = bound_3d {
+            assert!(sm.final_displacement().norm() < b);
+        }
+        let (mf, ms) = (stance_motion(f), stance_motion(sm));
+        eprintln!(
+            "{name}: smoothed final displacement {:.1} mm horizontal / {:.1} mm 3-D (filtered \
+             {:.1} / {:.1} mm); distance walked smoothed {:.2} m, filtered {:.2} m; mean motion \
+             through a stance smoothed {:.1} mm, filtered {:.1} mm",
+            1e3 * sm.final_displacement_horizontal(),
+            1e3 * sm.final_displacement().norm(),
+            1e3 * f.final_displacement_horizontal(),
+            1e3 * f.final_displacement().norm(),
+            sm.distance_walked(),
+            f.distance_walked(),
+            1e3 * ms,
+            1e3 * mf
+        );
+        assert!(ms < 0.2 * mf && ms < 0.005, "{ms} vs {mf}");
+        for (a, b) in f.sigma_horizontal.iter().zip(&sm.sigma_horizontal) {
+            assert!(*b <= a + 1e-9, "{b} > {a}");
+        }
+    }
 }

@@ -2,10 +2,11 @@
 //! by the zero-velocity-aided inertial navigation filter of [`crate::core::zupt`]. Reads x-io
 //! Gait-Tracking CSVs and x-IMU3 unit folders (a folder of unit folders: its units named with
 //! "foot"); prints per recording its duration, samples, distance walked, final displacement,
-//! stance fraction and standing periods, and optionally writes the tracks as one CSV. It is not
-//! the translation-manifold tracker (`posetrack track`).
+//! stance fraction and standing periods of the forward filter's track, then the same of the
+//! smoothed track (the RTS smoother of [`track_foot_smoothed`], offline), and optionally writes
+//! both tracks as one CSV. It is not the translation-manifold tracker (`posetrack track`).
 
-use crate::core::zupt::{FootTrack, ImuSample, ZuptParams, track_foot};
+use crate::core::zupt::{FootTrack, ImuSample, ZuptParams, track_foot_smoothed};
 use crate::formats::recording::ImuRecording;
 use crate::formats::xio::{
     XioKind, detect, read_gait_tracking_csv, read_ximu3_recording, read_ximu3_unit,
@@ -29,7 +30,8 @@ pub struct ZuptArgs {
     /// GUI); files with time keep their own.
     #[arg(long)]
     rate: Option<f64>,
-    /// Write every track to this CSV: `recording,t_s,x_m,y_m,z_m,stance,sigma_h_m`.
+    /// Write every track to this CSV: `recording,t_s,x_m,y_m,z_m,stance,sigma_h_m` (the forward
+    /// filter's), then `xs_m,ys_m,zs_m,sigma_hs_m` (the smoothed track's).
     #[arg(long)]
     to: Option<PathBuf>,
 }
@@ -40,17 +42,19 @@ pub fn run(a: ZuptArgs) -> Result<(), Box<dyn Error>> {
     for p in &a.paths {
         recordings.extend(read_foot_units(p, a.rate)?);
     }
-    let mut csv = String::from("recording,t_s,x_m,y_m,z_m,stance,sigma_h_m\n");
+    let mut csv =
+        String::from("recording,t_s,x_m,y_m,z_m,stance,sigma_h_m,xs_m,ys_m,zs_m,sigma_hs_m\n");
     for (label, rec) in &recordings {
         let samples = rec
             .inertial_samples()
             .map_err(|e| format!("{label}: {e}"))?;
         let rate = median_rate(&samples);
         let params = ZuptParams::for_rate(rate);
-        let track = track_foot(&samples, &params).map_err(|e| format!("{label}: {e}"))?;
-        print_summary(label, rate, &track);
+        let tracks = track_foot_smoothed(&samples, &params).map_err(|e| format!("{label}: {e}"))?;
+        print_summary(label, rate, &tracks.filtered);
+        print_smoothed(&tracks.smoothed, &tracks.filtered);
         if a.to.is_some() {
-            append_csv(&mut csv, label, &track);
+            append_csv(&mut csv, label, &tracks.filtered, &tracks.smoothed);
         }
     }
     if let Some(to) = &a.to {
@@ -151,20 +155,56 @@ fn print_summary(label: &str, rate: f64, track: &FootTrack) {
     );
 }
 
-fn append_csv(out: &mut String, label: &str, track: &FootTrack) {
+/// The smoothed track's line: its distance walked and height range (the filter's beside them),
+/// which is what the smoother changes; its final displacement is the filter's by construction
+/// (the last sample has no later data), printed to say so.
+fn print_smoothed(track: &FootTrack, filtered: &FootTrack) {
+    let d = track.final_displacement();
+    let (lo, hi) = height_range(track);
+    let (flo, fhi) = height_range(filtered);
+    println!(
+        "  smoothed (RTS, offline): distance walked {:.2} m; height {:+.3} to {:+.3} m (filter \
+         {:+.3} to {:+.3} m); final displacement {:.1} mm horizontal, {:.1} mm 3-D (the \
+         filter's: the last sample has no later data)",
+        track.distance_walked(),
+        lo,
+        hi,
+        flo,
+        fhi,
+        1e3 * track.final_displacement_horizontal(),
+        1e3 * d.norm()
+    );
+}
+
+/// Lowest and highest z of a track (m).
+fn height_range(track: &FootTrack) -> (f64, f64) {
+    track
+        .position
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+            (lo.min(p.z), hi.max(p.z))
+        })
+}
+
+fn append_csv(out: &mut String, label: &str, track: &FootTrack, smoothed: &FootTrack) {
     let name = label.replace('"', "\"\"");
     for i in 0..track.len() {
         let p = track.position[i];
+        let s = smoothed.position[i];
         // Writing to a String cannot fail.
         let _ = writeln!(
             out,
-            "\"{name}\",{},{},{},{},{},{}",
+            "\"{name}\",{},{},{},{},{},{},{},{},{},{}",
             track.t[i],
             p.x,
             p.y,
             p.z,
             u8::from(track.stance[i]),
-            track.sigma_horizontal[i]
+            track.sigma_horizontal[i],
+            s.x,
+            s.y,
+            s.z,
+            smoothed.sigma_horizontal[i]
         );
     }
 }

@@ -35,6 +35,9 @@
 //!   zero angular rate (ZARU, `ω_m - b_g = 0` with [`ZuptParams::zaru_sigma`]), which makes the
 //!   gyroscope bias, the vertical one included, observable. Each 3-axis measurement is its own
 //!   update (Joseph form); the error is injected into the nominal state and reset to zero.
+//! - **Smoothing** (offline, [`track_foot_smoothed`]): a Rauch-Tung-Striebel pass backwards over
+//!   each stride carries every stance's correction into the swing before it. It straightens the
+//!   path; it cannot change the last sample's estimate, hence the final displacement.
 //!
 //! Time is the samples' own (irregular intervals are integrated as they are); it must increase
 //! strictly, and intervals longer than [`ZuptParams::max_dt_s`] are refused, since integrating
@@ -402,6 +405,12 @@ pub struct ZuptFilter {
     last_statistic: f64,
     /// Time of the first sample of the current run of still windows (NaN when moving).
     still_since: f64,
+    /// The last propagation's error-state transition `Φ` (identity before the first), its
+    /// predicted covariance (before the updates) and the error the last step's updates injected:
+    /// what the smoother ([`track_foot_smoothed`]) needs of each step. Copies, no allocation.
+    phi: Mat15,
+    cov_prior: Mat15,
+    injected: Vec15,
 }
 
 fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
@@ -439,6 +448,9 @@ impl ZuptFilter {
             ring_next: 0,
             last_statistic: f64::NAN,
             still_since: f64::NAN,
+            phi: Mat15::identity(),
+            cov_prior: Mat15::zeros(),
+            injected: Vec15::zeros(),
         })
     }
 
@@ -511,6 +523,7 @@ impl ZuptFilter {
             }
         }
         let mut aligning = false;
+        self.injected = Vec15::zeros();
         if let Some(mut a) = self.align {
             if first {
                 a.t0 = t;
@@ -672,6 +685,7 @@ impl ZuptFilter {
         phi.fixed_view_mut::<3, 3>(V, BA).copy_from(&(-r * dt));
         phi.fixed_view_mut::<3, 3>(TH, BG).copy_from(&(-r * dt));
         let mut cov = phi * self.cov * phi.transpose();
+        self.phi = phi;
         let qa = pr.accel_noise * pr.accel_noise * dt;
         let qg = pr.gyro_noise * pr.gyro_noise * dt;
         let qba = pr.accel_bias_walk * pr.accel_bias_walk * dt;
@@ -683,6 +697,7 @@ impl ZuptFilter {
             cov[(BG + i, BG + i)] += qbg;
         }
         self.cov = cov;
+        self.cov_prior = cov;
     }
 
     /// Zero-velocity (and zero angular rate) measurement updates, one 3-axis block after the
@@ -715,6 +730,7 @@ impl ZuptFilter {
         let mut cov = ikh * self.cov * ikh.transpose() + k * k.transpose() * (sigma * sigma);
         cov = 0.5 * (cov + cov.transpose());
         self.cov = cov;
+        self.injected += dx;
         self.p += dx.fixed_rows::<3>(P);
         self.v += dx.fixed_rows::<3>(V);
         self.q = UnitQuaternion::from_scaled_axis(dx.fixed_rows::<3>(TH).into_owned()) * self.q;
@@ -916,49 +932,203 @@ impl FootTrack {
 /// Runs the filter over a whole recording. The first [`ZuptParams::align_s`] seconds must be
 /// still. Errors name the sample (0-based index into `samples`) and field.
 pub fn track_foot(samples: &[ImuSample], params: &ZuptParams) -> Result<FootTrack, ZuptError> {
+    check_recording(samples, params)?;
+    let detections = detect_stance(samples, params);
+    let mut filter = ZuptFilter::new(*params)?;
+    let mut track = FootTrack::with_capacity(samples.len());
+    for (s, d) in samples.iter().zip(detections) {
+        track.push(&filter.step_detected(s.t, s.gyro, s.accel, d)?);
+    }
+    Ok(track)
+}
+
+/// The checks of a whole recording before it is run: the parameters, every sample finite, and
+/// at least [`ZuptParams::align_s`] seconds.
+fn check_recording(samples: &[ImuSample], params: &ZuptParams) -> Result<(), ZuptError> {
     params.check()?;
     let duration = match (samples.first(), samples.last()) {
         (Some(a), Some(b)) => b.t - a.t,
         _ => 0.0,
     };
-    let long_enough = duration >= params.align_s;
-    if !long_enough {
-        // Name a bad sample first, if there is one, since it is the likelier cause.
-        for (i, s) in samples.iter().enumerate() {
-            check_sample(i, s.t, &s.gyro, &s.accel)?;
-        }
+    // A bad sample is named first, if there is one, since it is the likelier cause of a short
+    // record too.
+    for (i, s) in samples.iter().enumerate() {
+        check_sample(i, s.t, &s.gyro, &s.accel)?;
+    }
+    if duration < params.align_s {
         return Err(ZuptError::TooShort {
             samples: samples.len(),
             duration,
             align_s: params.align_s,
         });
     }
-    for (i, s) in samples.iter().enumerate() {
-        check_sample(i, s.t, &s.gyro, &s.accel)?;
+    Ok(())
+}
+
+impl FootTrack {
+    fn with_capacity(n: usize) -> FootTrack {
+        FootTrack {
+            t: Vec::with_capacity(n),
+            position: Vec::with_capacity(n),
+            attitude: Vec::with_capacity(n),
+            stance: Vec::with_capacity(n),
+            sigma_horizontal: Vec::with_capacity(n),
+            final_gyro_bias: Vector3::zeros(),
+            final_accel_bias: Vector3::zeros(),
+        }
     }
+
+    /// Appends a filter step.
+    fn push(&mut self, st: &FootState) {
+        self.t.push(st.t);
+        self.position.push(st.position);
+        self.attitude.push(st.attitude);
+        self.stance.push(st.stance);
+        self.sigma_horizontal.push(st.sigma_horizontal);
+        self.final_gyro_bias = st.gyro_bias;
+        self.final_accel_bias = st.accel_bias;
+    }
+
+    /// Appends `other`'s sample `i`.
+    fn push_from(&mut self, other: &FootTrack, i: usize) {
+        self.t.push(other.t[i]);
+        self.position.push(other.position[i]);
+        self.attitude.push(other.attitude[i]);
+        self.stance.push(other.stance[i]);
+        self.sigma_horizontal.push(other.sigma_horizontal[i]);
+    }
+}
+
+/// The forward filter's track and the smoother's, of one recording (see
+/// [`track_foot_smoothed`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SmoothedTracks {
+    /// The forward (causal in its filter, offline in its detector) track, as [`track_foot`].
+    pub filtered: FootTrack,
+    /// The fixed-interval smoothed track: each sample's estimate given the samples up to the end
+    /// of the stance phase after it. Its stance flags are the filter's; `sigma_horizontal` is
+    /// the smoothed covariance's.
+    pub smoothed: FootTrack,
+}
+
+/// Most samples [`track_foot_smoothed`] holds for one backward pass (5.6 kB each): a stance
+/// phase that would make a segment longer than this (5 s at 400 Hz) is cut there, which costs
+/// nothing measurable (the zero-velocity updates pin the velocity in stance, so later samples
+/// say almost nothing about earlier ones) and bounds the buffer at 11.5 MB; a swing is never
+/// cut.
+pub const MAX_SMOOTHING_SEGMENT: usize = 2048;
+
+/// One forward step as the smoother needs it: the posterior nominal state and covariance, and
+/// the transition from the previous step (`Φ`, the predicted covariance, the error the updates
+/// injected).
+#[derive(Clone, Copy)]
+struct SmootherStep {
+    index: usize,
+    p: Vector3<f64>,
+    q: UnitQuaternion<f64>,
+    cov: Mat15,
+    phi: Mat15,
+    cov_prior: Mat15,
+    injected: Vec15,
+}
+
+/// Runs the filter over a whole recording as [`track_foot`] does, and a Rauch-Tung-Striebel
+/// smoother behind it (fixed-interval, on the error state; Colomar, Nilsson and Händel,
+/// "Smoothing for ZUPT-aided INSs", IPIN 2012). The forward pass stores each step; at the last
+/// sample of every stance phase (and of the recording) the steps since the previous one are
+/// smoothed backwards from it: with `δx̂_k` the smoothed error of step k relative to the filter's
+/// posterior nominal state and `e_{k+1} = δx_{k+1} + δx̂_{k+1}` that of step k+1 relative to its
+/// predicted one (`δx_{k+1}` the error its updates injected: the error-state reset is part of
+/// the transition, its Jacobian taken as identity),
+/// `C_k = P_k Φ_kᵀ (P⁻_{k+1})⁻¹`, `δx̂_k = C_k e_{k+1}`,
+/// `P̂_k = P_k + C_k (P̂_{k+1} - P⁻_{k+1}) C_kᵀ`, `δx̂` = 0 and `P̂ = P` at the segment's last
+/// sample. The velocity error each stance reveals is so carried back into the swing before it
+/// (for a velocity error that grows as a random walk, its conditional mean given the end value
+/// is linear in time: x-io's linear drift removal is the special case). A segment ends at a
+/// stance's last sample, where the velocity is pinned, so that later samples would say almost
+/// nothing more; the memory is bounded by a stride (and [`MAX_SMOOTHING_SEGMENT`]).
+///
+/// What it does not change: the last sample's estimate is the filter's (it has no later data),
+/// so the final displacement is the filter's; the smoother straightens the path between.
+pub fn track_foot_smoothed(
+    samples: &[ImuSample],
+    params: &ZuptParams,
+) -> Result<SmoothedTracks, ZuptError> {
+    check_recording(samples, params)?;
     let detections = detect_stance(samples, params);
     let mut filter = ZuptFilter::new(*params)?;
-    let n = samples.len();
-    let mut track = FootTrack {
-        t: Vec::with_capacity(n),
-        position: Vec::with_capacity(n),
-        attitude: Vec::with_capacity(n),
-        stance: Vec::with_capacity(n),
-        sigma_horizontal: Vec::with_capacity(n),
-        final_gyro_bias: Vector3::zeros(),
-        final_accel_bias: Vector3::zeros(),
-    };
-    for (s, d) in samples.iter().zip(detections) {
-        let st = filter.step_detected(s.t, s.gyro, s.accel, d)?;
-        track.t.push(st.t);
-        track.position.push(st.position);
-        track.attitude.push(st.attitude);
-        track.stance.push(st.stance);
-        track.sigma_horizontal.push(st.sigma_horizontal);
-        track.final_gyro_bias = st.gyro_bias;
-        track.final_accel_bias = st.accel_bias;
+    let mut filtered = FootTrack::with_capacity(samples.len());
+    let mut segment: Vec<SmootherStep> =
+        Vec::with_capacity(MAX_SMOOTHING_SEGMENT.min(samples.len()));
+    let mut smoothed: Option<FootTrack> = None;
+    for (k, (s, d)) in samples.iter().zip(&detections).enumerate() {
+        let st = filter.step_detected(s.t, s.gyro, s.accel, *d)?;
+        filtered.push(&st);
+        if st.aligning {
+            continue;
+        }
+        segment.push(SmootherStep {
+            index: k,
+            p: st.position,
+            q: st.attitude,
+            cov: filter.cov,
+            phi: filter.phi,
+            cov_prior: filter.cov_prior,
+            injected: filter.injected,
+        });
+        let last = k + 1 == samples.len();
+        let stance_ends = st.stance && detections.get(k + 1).is_some_and(|n| !n.stance);
+        if last || stance_ends || (st.stance && segment.len() >= MAX_SMOOTHING_SEGMENT) {
+            // The smoothed track starts as a copy of the filtered one up to here.
+            let out = smoothed.get_or_insert_with(|| FootTrack::with_capacity(samples.len()));
+            while out.len() <= k {
+                out.push_from(&filtered, out.len());
+            }
+            smooth_segment(&segment, out);
+            segment.clear();
+        }
     }
-    Ok(track)
+    let mut smoothed = smoothed.unwrap_or_else(|| filtered.clone());
+    while smoothed.len() < filtered.len() {
+        smoothed.push_from(&filtered, smoothed.len());
+    }
+    smoothed.final_gyro_bias = filtered.final_gyro_bias;
+    smoothed.final_accel_bias = filtered.final_accel_bias;
+    Ok(SmoothedTracks { filtered, smoothed })
+}
+
+/// The backward pass over one segment (see [`track_foot_smoothed`]), writing the smoothed
+/// position, attitude and horizontal sigma of its samples into `out`.
+fn smooth_segment(segment: &[SmootherStep], out: &mut FootTrack) {
+    let Some(last) = segment.last() else {
+        return;
+    };
+    let mut dx = Vec15::zeros();
+    let mut cov = last.cov;
+    for j in (0..segment.len().saturating_sub(1)).rev() {
+        let (here, next) = (&segment[j], &segment[j + 1]);
+        // Cᵀ = (P⁻_{k+1})⁻¹ Φ_k P_k (P⁻ symmetric positive definite; if it is not numerically,
+        // the step keeps the filter's estimate).
+        let rhs = next.phi * here.cov;
+        let ct = match next.cov_prior.cholesky() {
+            Some(ch) => Some(ch.solve(&rhs)),
+            None => next.cov_prior.try_inverse().map(|inv| inv * rhs),
+        };
+        let Some(ct) = ct else {
+            dx = Vec15::zeros();
+            cov = here.cov;
+            continue;
+        };
+        let c = ct.transpose();
+        dx = c * (next.injected + dx);
+        cov = here.cov + c * (cov - next.cov_prior) * ct;
+        cov = 0.5 * (cov + cov.transpose());
+        let i = here.index;
+        out.position[i] = here.p + dx.fixed_rows::<3>(P);
+        out.attitude[i] =
+            UnitQuaternion::from_scaled_axis(dx.fixed_rows::<3>(TH).into_owned()) * here.q;
+        out.sigma_horizontal[i] = (cov[(P, P)] + cov[(P + 1, P + 1)]).max(0.0).sqrt();
+    }
 }
 
 /// The offline zero-velocity detector [`track_foot`] uses: the SHOE statistic over a window
@@ -1159,6 +1329,86 @@ mod tests {
             let last = track.position.len() - 1;
             let settled = track.position[last - (RATE as usize)];
             assert!((track.position[last] - settled).norm() < 1e-3);
+        }
+    }
+
+    /// The smoother on the hand-built stride of the test above with a vertical specific-force
+    /// error of b = 0.4 m/s^2 during the swing only (T = 0.5 s; as an accelerometer bias that
+    /// the standing before could not reveal). The true foot stays at height 0; the filter's
+    /// height error grows as b t²/2 through the swing (12.5 mm at mid-swing, 50 mm at its end),
+    /// with a velocity error bT = 0.2 m/s that the first zero-velocity updates reveal. The
+    /// derivation holds where the model explains that error as what it is, velocity error
+    /// accumulated in the swing: `accel_noise` is raised to 0.3 m/s^2/√Hz, so that the
+    /// velocity random walk over the swing (σ = 0.3·√T = 0.21 m/s) dominates every other
+    /// source (with the default 0.02 it is 0.014 m/s, and the filter blames part of a 14σ
+    /// error on the biases). Then the smoothed velocity error, a random walk conditioned on its
+    /// end value bT, is b T · t/T = b t, the error itself, and its integral b t²/2 is removed at
+    /// every sample: mid-swing within 2 mm where the filter is b t²/2 off, and nowhere further
+    /// from the truth than the end of the swing (the one estimate both share: a smoother cannot
+    /// change the last one's) plus 1 mm. The filter's own end is corrected through its
+    /// position-velocity covariance to under 1 cm of the 5 cm. The smoothed uncertainty is
+    /// nowhere above the filtered one.
+    #[test]
+    fn smoother_removes_a_swing_bias_from_the_whole_swing() {
+        let t_swing = 0.5;
+        let a_peak = 2.0 * std::f64::consts::PI / (t_swing * t_swing);
+        let tau = 2.0 * std::f64::consts::PI / t_swing;
+        let b = 0.4;
+        let in_swing = |t: f64| (2.0..2.0 + t_swing).contains(&t);
+        let samples = synthesize(
+            4.5,
+            |t| {
+                if in_swing(t) {
+                    Vector3::new(a_peak * (tau * (t - 2.0)).sin(), 0.0, b)
+                } else {
+                    Vector3::zeros()
+                }
+            },
+            |t| {
+                if in_swing(t) {
+                    3.0 * (tau * (t - 2.0)).sin()
+                } else {
+                    0.0
+                }
+            },
+            |t| {
+                if in_swing(t) {
+                    3.0 / tau * (1.0 - (tau * (t - 2.0)).cos())
+                } else {
+                    0.0
+                }
+            },
+            None,
+            Vector3::zeros(),
+        );
+        let params = ZuptParams {
+            accel_noise: 0.3,
+            ..ZuptParams::default()
+        };
+        let both = track_foot_smoothed(&samples, &params).unwrap();
+        assert_eq!(both.filtered, track_foot(&samples, &params).unwrap());
+        let (filtered, smoothed) = (&both.filtered, &both.smoothed);
+        let z = |tr: &FootTrack, t: f64| tr.position[(t * RATE) as usize].z;
+        let mid = 2.0 + t_swing / 2.0;
+        let expected = b * (t_swing / 2.0).powi(2) / 2.0;
+        let (zf, zs) = (z(filtered, mid), z(smoothed, mid));
+        assert!(
+            (zf - expected).abs() < 0.0015,
+            "filtered {zf}, b t²/2 {expected}"
+        );
+        assert!(zs.abs() < 0.002, "smoothed {zs}");
+        let end = filtered.position.last().unwrap().z;
+        assert!(end.abs() < 0.01, "end {end}");
+        assert_eq!(filtered.position.last(), smoothed.position.last());
+        let worst = |tr: &FootTrack| tr.position.iter().map(|p| p.z.abs()).fold(0.0, f64::max);
+        assert!(worst(smoothed) < end.abs() + 0.001, "{}", worst(smoothed));
+        assert!(worst(filtered) > 0.04, "{}", worst(filtered));
+        for (f, s) in filtered
+            .sigma_horizontal
+            .iter()
+            .zip(&smoothed.sigma_horizontal)
+        {
+            assert!(*s <= f + 1e-9, "{s} > {f}");
         }
     }
 
