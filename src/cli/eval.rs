@@ -242,14 +242,14 @@ fn write_curves(dir: &Path, evals: &[TrialEvaluation]) -> std::io::Result<()> {
         }
         std::fs::write(dir.join(format!("{}_error.csv", e.trial)), err)?;
         let mut tr = String::from(
-            "t,true_x,true_y,true_z,manifold_x,manifold_y,manifold_z,double_integration_x,double_integration_y,double_integration_z\n",
+            "t,true_x,true_y,true_z,manifold_x,manifold_y,manifold_z,double_integration_x,double_integration_y,double_integration_z,sigma_m\n",
         );
         for i in 0..e.times.len() {
             let (p, q, b) = (e.truth[i], e.manifold[i], e.double_integration[i]);
             let _ = writeln!(
                 tr,
-                "{},{},{},{},{},{},{},{},{},{}",
-                e.times[i], p[0], p[1], p[2], q[0], q[1], q[2], b[0], b[1], b[2]
+                "{},{},{},{},{},{},{},{},{},{},{}",
+                e.times[i], p[0], p[1], p[2], q[0], q[1], q[2], b[0], b[1], b[2], e.sigma[i]
             );
         }
         std::fs::write(dir.join(format!("{}_trajectory.csv", e.trial)), tr)?;

@@ -661,11 +661,16 @@ fn stack_blends(
 pub const GAIN_RANGE: f64 = 100.0;
 
 /// Per-cluster correlation gains `g_c`: least squares of the squared horizontal error summed over
-/// each sliding window of [`CORRELATION_WINDOW_S`] against `sum over the window of g_c dt^2
-/// tr(S_c)` (the variance the tracker adds), all clusters together, pulled towards the global
-/// gain with a weight of [`BLEND_PRIOR`] times the mean diagonal, and kept within a factor of
-/// [`GAIN_RANGE`] of it. One global gain mixes a run's flight, where contact odometry's errors add up, with
-/// walking, where they cancel.
+/// each sliding window of [`CORRELATION_WINDOW_S`] and of twice that against `a + sum over the
+/// window of g_c dt^2 tr(S_c)` (the variance the tracker adds), all clusters together, pulled
+/// towards the global gain with a weight of [`BLEND_PRIOR`] times the mean diagonal, and kept
+/// within a factor of [`GAIN_RANGE`] of it. One global gain mixes a run's flight, where contact
+/// odometry's errors add up, with walking, where they cancel. The intercept `a` (not used by the
+/// tracker) takes the part of a window's error that does not grow with its length: the noise of
+/// the samples a window starts and ends on, which telescopes away in between; without it the
+/// gains took that noise for growth. Measured (L, mems, seed 0, within 1 / 2 sigma): manifold
+/// euler 51 / 97 % before, 71 / 100 % with it; kinematic 68 / 87 % and 71 / 93 %; hybrid euler
+/// 97 / 99 % both.
 fn cluster_gains(
     clusters: &mut [ClusterError],
     global: f64,
@@ -680,11 +685,15 @@ fn cluster_gains(
         .iter()
         .map(|c| c.velocity_moments[0] + c.velocity_moments[2])
         .collect();
-    let mut ata = nalgebra::DMatrix::<f64>::zeros(k, k);
-    let mut atb = nalgebra::DVector::<f64>::zeros(k);
+    // Unknowns: the k gains, then the intercept (the bounded part of a window's squared error).
+    let m = k + 1;
+    let mut ata = nalgebra::DMatrix::<f64>::zeros(m, m);
+    let mut atb = nalgebra::DVector::<f64>::zeros(m);
     let mut row = vec![0.0f64; k];
     let mut touched: Vec<usize> = Vec::new();
-    for w in windows(dt, session_of) {
+    let mut wins = windows(dt, session_of);
+    wins.extend(windows_of(dt, session_of, 2.0 * CORRELATION_WINDOW_S));
+    for w in wins {
         touched.clear();
         let (mut ex, mut ey) = (0.0, 0.0);
         for r in w {
@@ -700,10 +709,14 @@ fn cluster_gains(
         let e2 = ex * ex + ey * ey;
         for &i in &touched {
             atb[i] += row[i] * e2;
+            ata[(i, k)] += row[i];
+            ata[(k, i)] += row[i];
             for &j in &touched {
                 ata[(i, j)] += row[i] * row[j];
             }
         }
+        ata[(k, k)] += 1.0;
+        atb[k] += e2;
     }
     let mean_diag = (0..k).map(|i| ata[(i, i)]).sum::<f64>() / k.max(1) as f64;
     let lambda = BLEND_PRIOR * mean_diag;
@@ -715,6 +728,7 @@ fn cluster_gains(
         ata[(c, c)] += lambda;
         atb[c] += lambda * global;
     }
+    ata[(k, k)] *= 1.0 + BLEND_PRIOR;
     let x = ata.cholesky().map(|ch| ch.solve(&atb));
     for (c, cl) in clusters.iter_mut().enumerate() {
         let g = x.as_ref().map_or(global, |x| x[c]);
