@@ -18,6 +18,7 @@
 //! positions and orientations (the displacement is linear in the four lengths).
 
 use super::features::KINEMATIC_SEGMENTS;
+use super::math::{quat_from_wxyz, sin_cos_many};
 use super::session::{CaptureSession, Device, Orientation, SegmentLengths};
 use nalgebra::{Matrix4, UnitQuaternion, Vector3, Vector4};
 use serde::{Deserialize, Serialize};
@@ -98,11 +99,32 @@ impl ContactSpec {
         orientations: &[Orientation],
         devices: &[Device],
     ) -> [UnitQuaternion<f64>; 7] {
-        self.devices.map(|d| {
-            orientations[d]
-                .to_quaternion(&devices[d].euler)
-                .unwrap_or_else(UnitQuaternion::identity)
-        })
+        // The half-angles of every Euler-angle device first, their sines and cosines in one
+        // batch (the step's largest cost was 21 separate `sin_cos` calls), then the products.
+        let mut half = [0.0f64; 24];
+        for (k, &d) in self.devices.iter().enumerate() {
+            if let Orientation::Euler(e) = &orientations[d] {
+                for a in 0..3 {
+                    half[3 * k + a] = 0.5 * e[a];
+                }
+            }
+        }
+        let (mut s, mut c) = ([0.0f64; 24], [0.0f64; 24]);
+        sin_cos_many(&half, &mut s, &mut c);
+        let mut out = [UnitQuaternion::identity(); 7];
+        for (k, &d) in self.devices.iter().enumerate() {
+            out[k] = match &orientations[d] {
+                Orientation::Euler(e) if e.iter().all(|v| v.is_finite()) => {
+                    let i = 3 * k;
+                    devices[d]
+                        .euler
+                        .compose_halves([s[i], s[i + 1], s[i + 2]], [c[i], c[i + 1], c[i + 2]])
+                }
+                Orientation::Euler(_) => UnitQuaternion::identity(),
+                Orientation::Quat(q) => quat_from_wxyz(*q).unwrap_or_else(UnitQuaternion::identity),
+            };
+        }
+        out
     }
 
     /// The unit vectors of the four foot points (see [`PointBasis`]).

@@ -161,6 +161,19 @@ impl EulerConvention {
 }
 
 impl EulerConvention {
+    /// The rotation for angles whose halves have the sines `s` and cosines `c`: the product of
+    /// the three axis rotations `(cos h, sin h u)` as [`EulerConvention::to_quaternion`] forms it
+    /// (nalgebra's `from_axis_angle` is that quaternion), for callers that computed the sines in a
+    /// batch ([`sin_cos_many`]).
+    #[inline]
+    pub fn compose_halves(&self, s: [f64; 3], c: [f64; 3]) -> UnitQuaternion<f64> {
+        let q = |i: usize| {
+            let u = self.axes[i].unit().into_inner() * s[i];
+            UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(c[i], u.x, u.y, u.z))
+        };
+        q(0) * q(1) * q(2)
+    }
+
     /// The convention with its axis indices and sign worked out once, for converting many
     /// quaternions (see [`EulerPlan::from_wxyz`]).
     pub fn plan(&self) -> EulerPlan {
@@ -339,6 +352,100 @@ pub fn y_up_rotation_to_world(q: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
     p * q * p.inverse()
 }
 
+/// Above this magnitude [`sin_cos_many`] hands an entry to the standard library: the range
+/// reduction there is exact only for `|j| <= 2` quarter turns (`j (pi/2)_hi` is then exact, a
+/// multiplication by 1 or 2), which covers `|x| <= 5 pi / 4 = 3.93`; the half-angles of Euler
+/// angles in `[-pi, pi]` are within `pi / 2`.
+pub const SIN_COS_FAST_LIMIT: f64 = 3.9;
+
+/// The sine and cosine of every entry of `x`, into `s` and `c`: a branch-free polynomial the
+/// compiler vectorises (with AVX2 when the CPU has it, four lanes; without fused multiply-adds, so
+/// both paths round identically), and the standard library for any entry beyond
+/// [`SIN_COS_FAST_LIMIT`] or not finite. Within 2 ulp of `f64::sin_cos` (tested); the
+/// tracker's contact odometry converts 21 angles a sample with it instead of 21 calls.
+pub fn sin_cos_many<const N: usize>(x: &[f64; N], s: &mut [f64; N], c: &mut [f64; N]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            unsafe { sin_cos_many_avx2(x, s, c) };
+            return;
+        }
+    }
+    sin_cos_body(x, s, c);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sin_cos_many_avx2<const N: usize>(x: &[f64; N], s: &mut [f64; N], c: &mut [f64; N]) {
+    sin_cos_body(x, s, c);
+}
+
+/// The body of [`sin_cos_many`]. With `j` the nearest whole number of quarter turns in `x`
+/// (rounded by adding and subtracting 1.5 2^52, which leaves the integer part in the last bits),
+/// `r = x - j pi/2` in two parts (`r` within `pi/4`), and Taylor series to the 17th and 18th
+/// powers: the first term left out is `r^19 / 19! < 1e-19` at `pi/4`, under half an ulp of the
+/// smallest result there (0.707). Then the quarter turns: `j = 0: (s, c)`, `1: (c, -s)`, `-1:
+/// (-c, s)`, `+-2: (-s, -c)`.
+#[inline(always)]
+fn sin_cos_body<const N: usize>(x: &[f64; N], s: &mut [f64; N], c: &mut [f64; N]) {
+    const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
+    const PIO2_HI: f64 = std::f64::consts::FRAC_PI_2;
+    // pi/2 - PIO2_HI: pi/2 = 1.57079632679489661923132169163975144..., PIO2_HI is
+    // 1.5707963267948965579989817342720925807952880859375 exactly.
+    const PIO2_LO: f64 = 6.123_233_995_736_766e-17;
+    // The series' coefficients from the highest power down: sine `(-1)^k / (2k + 1)!` for k = 8
+    // to 1 (17! down to 3!), cosine `(-1)^k / (2k)!` for k = 9 to 2 (18! down to 4!).
+    const SIN: [f64; 8] = [
+        1.0 / 355_687_428_096_000.0,
+        -1.0 / 1_307_674_368_000.0,
+        1.0 / 6_227_020_800.0,
+        -1.0 / 39_916_800.0,
+        1.0 / 362_880.0,
+        -1.0 / 5_040.0,
+        1.0 / 120.0,
+        -1.0 / 6.0,
+    ];
+    const COS: [f64; 8] = [
+        -1.0 / 6_402_373_705_728_000.0,
+        1.0 / 20_922_789_888_000.0,
+        -1.0 / 87_178_291_200.0,
+        1.0 / 479_001_600.0,
+        -1.0 / 3_628_800.0,
+        1.0 / 40_320.0,
+        -1.0 / 720.0,
+        1.0 / 24.0,
+    ];
+    let mut all_fast = true;
+    for i in 0..N {
+        let v = x[i];
+        all_fast &= v.abs() <= SIN_COS_FAST_LIMIT;
+        let j = (v * std::f64::consts::FRAC_2_PI + ROUND) - ROUND;
+        let r = (v - j * PIO2_HI) - j * PIO2_LO;
+        let z = r * r;
+        let mut ps = SIN[0];
+        let mut pc = COS[0];
+        for k in 1..8 {
+            ps = ps * z + SIN[k];
+            pc = pc * z + COS[k];
+        }
+        let sr = r + r * z * ps;
+        let cr = (1.0 - 0.5 * z) + z * z * pc;
+        let a = j.abs();
+        let odd = a == 1.0;
+        let even_sign = 1.0 - a; // 1 for j = 0, -1 for j = +-2
+        s[i] = if odd { j * cr } else { even_sign * sr };
+        c[i] = if odd { -j * sr } else { even_sign * cr };
+    }
+    if !all_fast {
+        for i in 0..N {
+            if !(x[i].abs() <= SIN_COS_FAST_LIMIT) {
+                (s[i], c[i]) = x[i].sin_cos();
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -488,5 +595,64 @@ mod tests {
         assert!(w.angle_to(&expect) < 1e-12);
         let src = r * v;
         assert!((y_up_to_world(&src) - w * y_up_to_world(&v)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn sin_cos_many_is_within_two_ulp_of_the_standard_library() {
+        // Seeded inputs over the fast range and beyond it (the fallback), plus the quarter-turn
+        // boundaries where the reduction changes branch.
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut xs: Vec<f64> = (0..4000).map(|_| (next() - 0.5) * 8.0).collect();
+        xs.extend((0..200).map(|_| (next() - 0.5) * 2e4));
+        for k in -3..=3 {
+            let b = k as f64 * std::f64::consts::FRAC_PI_4;
+            xs.extend([b, b + 1e-12, b - 1e-12, f64::from_bits(b.to_bits() + 1)]);
+        }
+        xs.extend([
+            0.0,
+            -0.0,
+            1e-300,
+            -1e-300,
+            SIN_COS_FAST_LIMIT,
+            -SIN_COS_FAST_LIMIT,
+        ]);
+        for chunk in xs.chunks_exact(24) {
+            let x: [f64; 24] = chunk.try_into().unwrap();
+            let (mut s, mut c) = ([0.0; 24], [0.0; 24]);
+            sin_cos_many(&x, &mut s, &mut c);
+            let (mut s2, mut c2) = ([0.0; 24], [0.0; 24]);
+            super::sin_cos_body(&x, &mut s2, &mut c2);
+            for i in 0..24 {
+                let (es, ec) = x[i].sin_cos();
+                // 2 ulp of the larger of the result and 2^-30 (absolute near zero crossings).
+                let tol = |v: f64| 2.0 * f64::EPSILON * v.abs().max(1.0 / (1u64 << 30) as f64);
+                assert!(
+                    (s[i] - es).abs() <= tol(es),
+                    "sin {} : {} vs {}",
+                    x[i],
+                    s[i],
+                    es
+                );
+                assert!(
+                    (c[i] - ec).abs() <= tol(ec),
+                    "cos {} : {} vs {}",
+                    x[i],
+                    c[i],
+                    ec
+                );
+                // The vector path and the portable one round alike.
+                assert_eq!(s[i].to_bits(), s2[i].to_bits(), "{}", x[i]);
+                assert_eq!(c[i].to_bits(), c2[i].to_bits(), "{}", x[i]);
+            }
+        }
+        let (mut s, mut c) = ([0.0; 2], [0.0; 2]);
+        sin_cos_many(&[f64::NAN, f64::INFINITY], &mut s, &mut c);
+        assert!(s.iter().chain(&c).all(|v| v.is_nan()));
     }
 }
