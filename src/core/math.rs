@@ -439,9 +439,11 @@ fn sin_cos_body<const N: usize>(x: &[f64; N], s: &mut [f64; N], c: &mut [f64; N]
     }
     if !all_fast {
         for i in 0..N {
-            if !(x[i].abs() <= SIN_COS_FAST_LIMIT) {
-                (s[i], c[i]) = x[i].sin_cos();
+            // NaN fails the test too and goes to the standard library (NaN out).
+            if x[i].abs() <= SIN_COS_FAST_LIMIT {
+                continue;
             }
+            (s[i], c[i]) = x[i].sin_cos();
         }
     }
 }
