@@ -5,7 +5,7 @@
 
 use super::import::write_session;
 use crate::core::features::FeatureEncoding;
-use crate::core::model::{TrainParams, train};
+use crate::core::model::{Method, TrainParams, train};
 use crate::core::sensors::NoisePreset;
 use crate::protocols::{LoadOptions, load_session, s16_locomotion};
 use clap::Args;
@@ -34,6 +34,11 @@ pub struct TrainArgs {
     /// Posture encoding.
     #[arg(long, default_value = "euler")]
     features: FeatureEncoding,
+    /// How translation is produced: manifold (the paper), contact (contact odometry) or hybrid
+    /// (both, blended per cluster as training learned); contact and hybrid need the seven leg
+    /// devices and segment lengths (or optical positions to fit them).
+    #[arg(long, default_value = "manifold")]
+    method: Method,
     /// Sensor error preset of the virtual devices.
     #[arg(long, default_value = "mems")]
     noise: NoisePreset,
@@ -79,6 +84,7 @@ pub fn run(a: TrainArgs) -> Result<(), Box<dyn std::error::Error>> {
         write_session(p, &sessions[0])?;
     }
     let params = TrainParams {
+        method: a.method,
         features: a.features,
         latent_dim: a.features.default_latent_dim(),
         seed: a.seed,
@@ -95,8 +101,9 @@ pub fn run(a: TrainArgs) -> Result<(), Box<dyn std::error::Error>> {
         .map(|d| d.name.as_str())
         .collect();
     eprintln!(
-        "wrote {} ({} encoding, devices {}, {} clusters, {} training sessions)",
+        "wrote {} ({} method, {} encoding, devices {}, {} clusters, {} training sessions)",
         a.to.display(),
+        a.method,
         a.features,
         names.join(", "),
         model.clusters.len(),
