@@ -25,7 +25,6 @@ use posetrack::core::zupt::{ZuptParams, track_foot};
 use posetrack::formats::assemble::{AssembleOptions, assemble};
 use posetrack::formats::track::{TrackOptions, track_session};
 use posetrack::formats::xio::read_ximu3_recording;
-use posetrack::protocols::{LoadOptions, S16_DIR, load_session, s16_locomotion};
 
 /// (path length, distance from start to end), horizontal, metres.
 fn path_and_closure(xy: &[[f64; 2]]) -> (f64, f64) {
@@ -65,12 +64,7 @@ fn on_a_real_walk_contact_and_hybrid_agree_with_the_feet_and_the_manifold_does_n
     let cal = calibrate(&session, &CalibrationOptions::default()).unwrap();
     let session = cal.apply(&session).unwrap();
 
-    let data = common::data_dir();
-    let opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
-    let s16: Vec<CaptureSession> = s16_locomotion()
-        .iter()
-        .map(|n| load_session(&data.join(S16_DIR).join(format!("{n}.bvh")), &opts).unwrap())
-        .collect();
+    let s16 = common::s16_sessions(NoisePreset::Mems, 0);
     let refs: Vec<&CaptureSession> = s16.iter().collect();
     let mut result = Vec::new();
     for method in [Method::Manifold, Method::Contact, Method::Hybrid] {

@@ -12,9 +12,7 @@ use posetrack::core::model::{Method, TrainParams, train};
 use posetrack::core::sensors::NoisePreset;
 use posetrack::core::session::CaptureSession;
 use posetrack::core::tracker::{Sample, Tracker, TrackerConfig};
-use posetrack::protocols::{
-    LONG_WALK_DIR, LONG_WALKS, LoadOptions, S16_DIR, load_session, s16_locomotion,
-};
+use posetrack::protocols::{LONG_WALK_DIR, LONG_WALKS, LoadOptions, load_session};
 
 /// Speed below which the optical pelvis counts as at rest, m/s, over 0.2 s (a slow walk is
 /// 0.8 m/s; turning on the spot sways the pelvis by a few centimetres a second).
@@ -55,10 +53,7 @@ fn rests(s: &CaptureSession) -> Vec<(usize, usize)> {
 fn standing_and_turning_on_the_spot_drift_less_than_5_cm_per_10_s() {
     let data = common::data_dir();
     let opts = LoadOptions::with_noise(NoisePreset::Mems, 0);
-    let train_set: Vec<CaptureSession> = s16_locomotion()
-        .iter()
-        .map(|n| load_session(&data.join(S16_DIR).join(format!("{n}.bvh")), &opts).unwrap())
-        .collect();
+    let train_set = common::s16_sessions(NoisePreset::Mems, 0);
     let refs: Vec<&CaptureSession> = train_set.iter().collect();
     let walks: Vec<CaptureSession> = LONG_WALKS
         .iter()

@@ -26,3 +26,17 @@ pub fn data_file(rel: &str) -> PathBuf {
     );
     p
 }
+
+/// The 48 S16 locomotion trials (protocol L's training set) under a sensor preset and seed.
+pub fn s16_sessions(
+    noise: posetrack::core::sensors::NoisePreset,
+    seed: u64,
+) -> Vec<posetrack::core::session::CaptureSession> {
+    use posetrack::protocols::{LoadOptions, S16_DIR, load_session, s16_locomotion};
+    let data = data_dir();
+    let opts = LoadOptions::with_noise(noise, seed);
+    s16_locomotion()
+        .iter()
+        .map(|n| load_session(&data.join(S16_DIR).join(format!("{n}.bvh")), &opts).unwrap())
+        .collect()
+}
