@@ -161,6 +161,16 @@ fn a_hybrid_tracker_checkpoints_exactly_and_steps_without_allocating() {
     let state = a.state();
     let json = serde_json::to_string(&state).unwrap();
     let mut b = Tracker::new(&model, cfg).unwrap();
+    // A checkpoint whose smoothed support heights are not finite is refused, naming the contact
+    // state, and leaves the tracker as it was; one of before the heights existed still restores.
+    let mut bad = state.clone();
+    bad.contact.as_mut().unwrap().heights = Some([0.0, f64::NAN, 0.0, 0.0]);
+    let err = b.restore(&bad).unwrap_err().to_string();
+    assert!(err.contains("contact state"), "{err}");
+    let mut old = state.clone();
+    old.contact.as_mut().unwrap().heights = None;
+    assert!(!serde_json::to_string(&old).unwrap().contains("heights"));
+    Tracker::new(&model, cfg).unwrap().restore(&old).unwrap();
     b.restore(&serde_json::from_str(&json).unwrap()).unwrap();
     let before = ALLOCS.load(Ordering::Relaxed);
     for i in half..test.frames.len() {
