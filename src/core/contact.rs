@@ -174,7 +174,7 @@ pub fn support_heights(prev: Option<&[f64; 4]>, points: &[Vector3<f64>; 4]) -> [
     let a = SUPPORT_SMOOTHING;
     match prev {
         Some(p) => [0, 1, 2, 3].map(|i| p[i] + (points[i].z - p[i]) * a),
-        None => points.map(|p| p.z),
+        None => heights(points),
     }
 }
 

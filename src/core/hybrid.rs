@@ -13,12 +13,12 @@
 //!    those very points, 60 or so per cluster), and a blend or an error model learned from them
 //!    would trust it too much. With one session the predictions are in-sample (recorded as 0
 //!    folds).
-//! 3. **Blend (hybrid).** Per cluster of the full model and per body axis, the velocity is
-//!    `a v_contact + b v_manifold`, `(a, b)` by least squares on the held-out predictions with a
-//!    weak pull towards `(1, 0)` (a cluster with few points trusts the contact). The gain `a`
-//!    absorbs the subject's systematic contact error (a segment-length error scales the stride;
-//!    foot roll and skin motion shorten it); `b` takes over where no foot is planted (the flight
-//!    of a run, where contact odometry reports the swing of the lowest foot). There is no
+//! 3. **Blend (hybrid).** Per cluster of the full model, the horizontal velocity is
+//!    `a v_contact + b v_manifold`, `(a, b)` by least squares of 2 s windows' displacements on the held-out
+//!    predictions, pulled towards a prior: `a` the cluster's planted-foot fraction times the
+//!    subject's contact gain (a rolling foot's joints under-report the stride; a segment-length
+//!    error scales it), `b` the rest ([`fit_blends`]). `b` takes over where no foot is planted
+//!    (the flight of a run, where contact odometry reports the swing of the lowest foot). There is no
 //!    intercept: a posture change of zero (standing) is a velocity of zero, so standing and
 //!    turning on the spot cannot invent translation.
 //! 4. **Error model.** Per cluster, the second moments of the horizontal body-frame velocity
@@ -73,7 +73,7 @@ pub const STACK_WINDOW_S: f64 = 2.0;
 
 /// The pull of the fitted blends towards the planted-fraction blends ([`fit_blends`]), as a
 /// fraction of the normal matrix's mean diagonal: weak, so the runs' clusters can hand their
-/// flight to the manifold. Measured with [`STACK_WINDOW_S`] (mems, seed 0, median / max PDE, B
+/// flight to the manifold. Measured over windows of 1, 2 and 3 s (mems, seed 0, median / max PDE, B
 /// with kinematic features, L with euler):
 ///
 /// | window | prior | B | L |

@@ -130,9 +130,9 @@ impl EulerConvention {
 
     /// The rotation for angles `[first, second, third]` in radians.
     pub fn to_quaternion(&self, angles: [f64; 3]) -> UnitQuaternion<f64> {
-        self.axes[0].rotation(angles[0])
-            * self.axes[1].rotation(angles[1])
-            * self.axes[2].rotation(angles[2])
+        // `0.5 * a` is `a / 2` exactly, as nalgebra's `from_axis_angle` halves it.
+        let sc = angles.map(|a| (0.5 * a).sin_cos());
+        self.compose_halves(sc.map(|v| v.0), sc.map(|v| v.1))
     }
 
     /// The angles `[first, second, third]` of a rotation, the first and third in `[-pi, pi]`, the
@@ -162,9 +162,9 @@ impl EulerConvention {
 
 impl EulerConvention {
     /// The rotation for angles whose halves have the sines `s` and cosines `c`: the product of
-    /// the three axis rotations `(cos h, sin h u)` as [`EulerConvention::to_quaternion`] forms it
-    /// (nalgebra's `from_axis_angle` is that quaternion), for callers that computed the sines in a
-    /// batch ([`sin_cos_many`]).
+    /// the three axis rotations `(cos h, sin h u)` (nalgebra's `from_axis_angle`, to the bit).
+    /// [`EulerConvention::to_quaternion`] calls it with the standard library's sines; contact
+    /// odometry with a batch's ([`sin_cos_many`]).
     #[inline]
     pub fn compose_halves(&self, s: [f64; 3], c: [f64; 3]) -> UnitQuaternion<f64> {
         let q = |i: usize| {
