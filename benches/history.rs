@@ -50,7 +50,7 @@ async fn main() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let db = dir.join("posetrack.db");
-    let server = Server::start(ServerConfig::new(&db, "127.0.0.1:0"))
+    let server = Server::start(ServerConfig::new(db.display().to_string(), "127.0.0.1:0"))
         .await
         .unwrap();
     let admin = server.admin_token.clone().unwrap();
@@ -69,7 +69,7 @@ async fn main() {
     let sid = subj["id"].as_i64().unwrap();
     // The history, written the way the writer writes it: 25 estimates per block, 1,000 blocks
     // per transaction.
-    let store = Store::open(&db).await.unwrap();
+    let store = Store::open(&db.display().to_string()).await.unwrap();
     let num = store
         .insert_stream("bench-stream", sid, 1, "{}")
         .await

@@ -35,7 +35,7 @@ async fn run() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let server = Server::start(ServerConfig {
-        db: dir.join("posetrack.db"),
+        db: dir.join("posetrack.db").display().to_string(),
         bind: "127.0.0.1:0".into(),
         static_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),
         metrics_token: None,

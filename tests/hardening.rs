@@ -310,10 +310,7 @@ struct Child {
     token: Option<String>,
 }
 
-async fn spawn_server(
-    db: &std::path::Path,
-    log: Option<&str>,
-) -> (Child, tokio::process::ChildStderr) {
+async fn spawn_server(db: &str, log: Option<&str>) -> (Child, tokio::process::ChildStderr) {
     use tokio::io::AsyncBufReadExt;
     let mut cmd = tokio::process::Command::new(env!("CARGO_BIN_EXE_posetrack"));
     cmd.arg("serve")
@@ -372,7 +369,7 @@ fn sample_json(f: &posetrack::core::session::Frame) -> Value {
 /// stored once, equal to what the gateway received.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn acknowledged_estimates_survive_kill_9_and_a_seq_never_names_two_estimates() {
-    let db = common::server::fresh_dir("kill9").join("posetrack.db");
+    let db = common::server::fresh_db("kill9").await;
     let (mut srv, _err) = spawn_server(&db, None).await;
     let admin = srv.token.clone().unwrap();
     // Train through a TestServer-like client against the child.
@@ -559,14 +556,11 @@ async fn idempotency_keys_make_creating_posts_safe_to_retry() {
     // A crash after the commit, before the answer was recorded.
     let (st, c1) = post("k-2", json!({"name": "Carol"})).await;
     assert_eq!(st, 201);
-    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", s.db.display()))
-        .await
-        .unwrap();
-    sqlx::query("UPDATE idempotency SET status = NULL, response = NULL WHERE key = 'k-2'")
-        .execute(&pool)
-        .await
-        .unwrap();
-    pool.close().await;
+    common::server::raw_exec(
+        &s.db,
+        "UPDATE idempotency SET status = NULL, response = NULL WHERE key = 'k-2'",
+    )
+    .await;
     let (st, c2) = post("k-2", json!({"name": "Carol"})).await;
     assert_eq!(st, 201, "{c2}");
     assert_eq!(c1["id"], c2["id"]);
@@ -850,7 +844,7 @@ async fn pages_send_security_headers() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tokens_in_urls_never_reach_the_log() {
     use tokio::io::AsyncReadExt;
-    let db = common::server::fresh_dir("redact").join("posetrack.db");
+    let db = common::server::fresh_db("redact").await;
     let (mut srv, mut err) = spawn_server(&db, Some("trace")).await;
     let token = srv.token.clone().unwrap();
     let url = format!("ws://{}/api/v1/ws/live?token={token}", srv.addr);
@@ -974,14 +968,16 @@ fn the_openapi_document_states_every_constraint_and_status() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_failed_first_start_does_not_lock_the_operator_out() {
     use posetrack::http::{Server, ServerConfig};
-    let dir = common::server::fresh_dir("first-start");
-    let db = dir.join("posetrack.db");
+    let db = common::server::fresh_db("first-start").await;
     let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = taken.local_addr().unwrap().to_string();
     for bind in [addr.as_str(), "not an address"] {
         let r = Server::start(ServerConfig::new(&db, bind)).await;
         assert!(r.is_err(), "{bind}");
-        assert!(!db.exists(), "{bind}: no database created");
+        assert!(
+            common::server::db_is_empty(&db).await,
+            "{bind}: no database created"
+        );
     }
     // A start whose token never reached its operator (not marked shown).
     let s1 = Server::start(ServerConfig::new(&db, "127.0.0.1:0"))

@@ -5,7 +5,7 @@
 mod common;
 
 use common::data_file;
-use common::server::{TestServer, close_code, fresh_dir, recv, send, train, upload_bvh};
+use common::server::{TestServer, close_code, fresh_db, fresh_dir, recv, send, train, upload_bvh};
 use futures_util::SinkExt;
 use posetrack::storage::{BlockWrite, Packed, Store};
 use serde_json::{Value, json};
@@ -146,13 +146,14 @@ async fn history_is_counted_and_thinned_exactly_across_blocks() {
     s.stop().await;
 }
 
-/// A database written by version 1 (one row per estimate in `estimates`) is converted to
+/// A SQLite database written by version 1 (one row per estimate in `estimates`; PostgreSQL
+/// came later and never had them) is converted to
 /// blocks when the service opens it: same history, same latest position, old table gone.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_version_1_history_is_converted_to_blocks() {
+async fn a_version_1_sqlite_history_is_converted_to_blocks() {
     let db = fresh_dir("blocks-legacy").join("posetrack.db");
     {
-        let store = Store::open(&db).await.unwrap();
+        let store = Store::open(&db.display().to_string()).await.unwrap();
         store.close().await;
     }
     // Put back what version 1 had: its estimates table with rows of two streams (one with a
@@ -191,7 +192,7 @@ async fn a_version_1_history_is_converted_to_blocks() {
                 .unwrap();
         }
     }
-    let mut s = TestServer::start_on(db.clone()).await;
+    let mut s = TestServer::start_on(db.display().to_string()).await;
     let (st, track) = s
         .get("/api/v1/subjects/1/track?max_points=100000", &s.admin)
         .await;
@@ -230,15 +231,16 @@ async fn a_version_1_history_is_converted_to_blocks() {
     assert_eq!(old, None, "the version-1 table is dropped");
 }
 
-/// Blocks written before estimates carried their uncertainty (45-byte records, written here
+/// SQLite blocks written before estimates carried their uncertainty (PostgreSQL came later;
+/// 45-byte records, written here
 /// byte by byte as that version did, not by today's encoder) read back beside new blocks (with
 /// `sigma_m`, `cov`, `novelty`, `novel`) in one history, over HTTP, before and after a restart:
 /// the old with zero uncertainty, the new bit for bit.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn blocks_without_uncertainty_read_back_beside_blocks_with_it() {
+async fn sqlite_blocks_without_uncertainty_read_back_beside_blocks_with_it() {
     let db = fresh_dir("blocks-layouts").join("posetrack.db");
     {
-        let store = Store::open(&db).await.unwrap();
+        let store = Store::open(&db.display().to_string()).await.unwrap();
         store.close().await;
     }
     let old_n = 30usize;
@@ -294,7 +296,7 @@ async fn blocks_without_uncertainty_read_back_beside_blocks_with_it() {
         })
         .collect();
     {
-        let store = Store::open(&db).await.unwrap();
+        let store = Store::open(&db.display().to_string()).await.unwrap();
         let num = store.insert_stream("new", 1, 1, "{}").await.unwrap();
         store
             .insert_estimates(
@@ -355,7 +357,7 @@ async fn blocks_without_uncertainty_read_back_beside_blocks_with_it() {
     };
     let mut admin = String::new();
     for _restart in 0..2 {
-        let mut s = TestServer::start_on(db.clone()).await;
+        let mut s = TestServer::start_on(db.display().to_string()).await;
         if admin.is_empty() {
             admin = s.admin.clone();
         }
@@ -384,7 +386,7 @@ async fn blocks_without_uncertainty_read_back_beside_blocks_with_it() {
 /// with 1013 until the shedding stops.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_service_that_is_behind_sheds_late_samples_and_says_so() {
-    let mut s = TestServer::start_with(fresh_dir("shed").join("posetrack.db"), 50).await;
+    let mut s = TestServer::start_with(fresh_db("shed").await, 50).await;
     let (_, subj) = s
         .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
         .await;

@@ -201,7 +201,7 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
         .into());
     }
     let cfg = ServerConfig {
-        db,
+        db: db.to_string_lossy().into_owned(),
         bind: a.bind.clone(),
         static_dir: a.static_dir.clone().unwrap_or_else(default_static_dir),
         metrics_token: None,
@@ -233,7 +233,7 @@ async fn demo(
     };
     println!(
         "posetrack demo: service on http://{addr} (database {})",
-        cfg.db.display()
+        cfg.db
     );
     let subject = c
         .post(

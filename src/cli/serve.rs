@@ -8,9 +8,10 @@ use std::path::PathBuf;
 /// Options of `posetrack serve`.
 #[derive(Debug, Args)]
 pub struct ServeArgs {
-    /// The SQLite database file (created if missing).
+    /// The database: a SQLite file (created if missing) or `sqlite:PATH`, or a PostgreSQL URL
+    /// `postgres://user@host/dbname` (the database must exist; the schema is created).
     #[arg(long, env = "POSETRACK_DB", default_value = "posetrack.db")]
-    pub db: PathBuf,
+    pub db: String,
     /// Address to listen on.
     #[arg(long, env = "POSETRACK_BIND", default_value = "127.0.0.1:8080")]
     pub bind: String,
@@ -45,9 +46,9 @@ pub struct TokenCreateArgs {
     /// A label to remember it by.
     #[arg(long)]
     pub label: Option<String>,
-    /// The SQLite database file.
+    /// The database (as `serve --db`).
     #[arg(long, env = "POSETRACK_DB", default_value = "posetrack.db")]
-    pub db: PathBuf,
+    pub db: String,
 }
 
 fn runtime() -> std::io::Result<tokio::runtime::Runtime> {

@@ -78,20 +78,23 @@ impl Modify for BearerAuth {
 pub struct Health {
     /// `ok`.
     pub status: String,
-    /// SQLite journal mode (`wal`).
+    /// The database backend: `sqlite` or `postgres`.
+    pub database: String,
+    /// SQLite's journal mode (`wal`); `wal` on PostgreSQL, which always writes ahead.
     pub journal_mode: String,
-    /// Whether SQLite enforces foreign keys (true).
+    /// Whether the database enforces foreign keys (true).
     pub foreign_keys: bool,
 }
 
 #[utoipa::path(get, path = "/healthz", tag = "health",
     responses((status = 200, body = Health), (status = 500, body = error::ErrorBody)))]
 async fn healthz(State(state): State<Arc<AppState>>) -> error::ApiResult<Json<Health>> {
-    let (mode, fk) = state.store.pragmas().await?;
+    let h = state.store.health().await?;
     Ok(Json(Health {
         status: "ok".into(),
-        journal_mode: mode,
-        foreign_keys: fk,
+        database: h.backend.into(),
+        journal_mode: h.journal_mode,
+        foreign_keys: h.foreign_keys,
     }))
 }
 
@@ -285,7 +288,8 @@ async fn no_such_route(uri: axum::http::Uri) -> error::ApiError {
 /// How to run the server.
 #[derive(Clone, Debug)]
 pub struct ServerConfig {
-    pub db: PathBuf,
+    /// The database: a SQLite file path or `sqlite:` URL, or a `postgres://` URL.
+    pub db: String,
     pub bind: String,
     pub static_dir: PathBuf,
     /// A bearer secret that may read `/metrics` (for a Prometheus scraper), besides admin tokens.
@@ -297,7 +301,7 @@ pub struct ServerConfig {
 
 impl ServerConfig {
     /// A database and an address; the source tree's pages, no metrics token.
-    pub fn new(db: impl Into<PathBuf>, bind: impl Into<String>) -> ServerConfig {
+    pub fn new(db: impl Into<String>, bind: impl Into<String>) -> ServerConfig {
         ServerConfig {
             db: db.into(),
             bind: bind.into(),
@@ -368,6 +372,11 @@ impl Server {
             let _ = tcp.set_nodelay(true);
         });
         let store = Store::open(&cfg.db).await?;
+        let db_shown = cfg
+            .db
+            .parse::<crate::storage::DbUrl>()
+            .map(|u| u.to_string())
+            .unwrap_or_default();
         let (admin_token, admin_token_id) = {
             let token = crate::service::new_token();
             match store
@@ -410,7 +419,7 @@ impl Server {
                 })
                 .await
         });
-        tracing::info!(%addr, db = %cfg.db.display(), "posetrack listening");
+        tracing::info!(%addr, db = %db_shown, "posetrack listening");
         Ok(Server {
             addr,
             admin_token,

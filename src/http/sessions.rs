@@ -15,7 +15,7 @@ use crate::service::idempotency::Answer;
 use crate::service::ingest::{self, Upload};
 use crate::service::recording::RecordingOptions;
 use crate::service::{AppState, limits};
-use crate::storage::{NewSession, Role};
+use crate::storage::{NewSession, Role, SessionRow};
 use axum::Json;
 use axum::body::Body;
 use axum::extract::{FromRequest, Multipart, Request, State};
@@ -25,8 +25,44 @@ use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use utoipa::ToSchema;
 
-/// A session's summary: the stored row (see [`SessionRow`]).
-pub use crate::storage::SessionRow as SessionSummary;
+/// A session's summary (the frames are downloaded separately).
+#[derive(Clone, Debug, PartialEq, Serialize, ToSchema)]
+pub struct SessionSummary {
+    pub id: i64,
+    pub subject_id: i64,
+    pub name: String,
+    /// `json`, `csv`, `bvh` or `asf_amc`.
+    pub source: String,
+    pub frames: i64,
+    pub duration_s: f64,
+    pub devices: Vec<String>,
+    /// Horizontal distance travelled by the optical position; null without ground truth.
+    pub distance_m: Option<f64>,
+    pub has_ground_truth: bool,
+    pub has_acceleration: bool,
+    /// SHA-256 of the stored session JSON.
+    pub digest: String,
+    pub created_at: i64,
+}
+
+impl From<SessionRow> for SessionSummary {
+    fn from(r: SessionRow) -> SessionSummary {
+        SessionSummary {
+            id: r.id,
+            subject_id: r.subject_id,
+            name: r.name,
+            source: r.source,
+            frames: r.frames,
+            duration_s: r.duration_s,
+            devices: r.devices,
+            distance_m: r.distance_m,
+            has_ground_truth: r.has_ground_truth,
+            has_acceleration: r.has_acceleration,
+            digest: r.digest,
+            created_at: r.created_at,
+        }
+    }
+}
 
 /// What an upload stored.
 #[derive(Debug, Serialize, ToSchema)]
@@ -273,8 +309,9 @@ fn recording_option(o: &mut RecordingOptions, name: &str, text: &str) -> ApiResu
 /// The parsing of an upload, to run off the async runtime.
 type ParseFn = Box<dyn FnOnce() -> ServiceResult<Vec<NewSession>> + Send>;
 
-fn sessions_answer(rows: Vec<SessionSummary>) -> ServiceResult<Answer> {
-    idem::answer(StatusCode::CREATED, &SessionsCreated { sessions: rows })
+fn sessions_answer(rows: Vec<SessionRow>) -> ServiceResult<Answer> {
+    let sessions = rows.into_iter().map(SessionSummary::from).collect();
+    idem::answer(StatusCode::CREATED, &SessionsCreated { sessions })
 }
 
 #[utoipa::path(post, path = "/api/v1/subjects/{id}/sessions", tag = "sessions",
@@ -378,7 +415,8 @@ pub async fn list_sessions(
     ApiPath(id): ApiPath<i64>,
 ) -> ApiResult<Json<Vec<SessionSummary>>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
-    Ok(Json(state.store.sessions(id).await?))
+    let rows = state.store.sessions(id).await?;
+    Ok(Json(rows.into_iter().map(SessionSummary::from).collect()))
 }
 
 #[utoipa::path(get, path = "/api/v1/subjects/{id}/sessions/{session_id}", tag = "sessions",
@@ -392,7 +430,7 @@ pub async fn get_session(
     ApiPath((id, sid)): ApiPath<(i64, i64)>,
 ) -> ApiResult<Json<SessionSummary>> {
     auth.require(&[Role::Analyst, Role::Operator])?;
-    Ok(Json(state.store.session(id, sid).await?))
+    Ok(Json(state.store.session(id, sid).await?.into()))
 }
 
 /// The download format.

@@ -4,9 +4,9 @@
 //! types only: parsing the body and every check are the service's
 //! ([`crate::service::calibrations`]).
 
-use super::{IdemClaim, Result, Store, StoreError, not_found, now_ms, sha256_hex};
+use super::{IdemClaim, Result, Store, StoreError, not_found, now_ms, on_pool, on_tx, sha256_hex};
 use serde::Serialize;
-use sqlx::{AssertSqlSafe, Row};
+use sqlx::AssertSqlSafe;
 
 /// A stored calibration, with its JSON (a few kilobytes: one mounting per device).
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -44,17 +44,31 @@ pub struct NewCalibration {
 const COLS: &str = "c.id, c.subject_id, c.version, c.session_id, c.source, c.options, c.digest, c.body, \
      c.created_at";
 
-fn row_from(row: &sqlx::sqlite::SqliteRow) -> Result<CalibrationRow> {
+/// A `calibrations` row as stored.
+#[derive(sqlx::FromRow)]
+struct CalibrationRecord {
+    id: i64,
+    subject_id: i64,
+    version: i64,
+    session_id: Option<i64>,
+    source: String,
+    options: String,
+    digest: String,
+    body: String,
+    created_at: i64,
+}
+
+fn row_from(r: CalibrationRecord) -> Result<CalibrationRow> {
     Ok(CalibrationRow {
-        id: row.get(0),
-        subject_id: row.get(1),
-        version: row.get(2),
-        session_id: row.get(3),
-        source: row.get(4),
-        options: super::json_col(row.get::<&str, _>(5))?,
-        digest: row.get(6),
-        body: row.get(7),
-        created_at: row.get(8),
+        id: r.id,
+        subject_id: r.subject_id,
+        version: r.version,
+        session_id: r.session_id,
+        source: r.source,
+        options: super::json_col(&r.options)?,
+        digest: r.digest,
+        body: r.body,
+        created_at: r.created_at,
     })
 }
 
@@ -67,33 +81,28 @@ impl Store {
         idem: Option<&IdemClaim>,
     ) -> Result<CalibrationRow> {
         let mut tx = self.write_tx().await?;
-        let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM subjects WHERE id = ?")
-            .bind(c.subject_id)
-            .fetch_optional(&mut *tx)
-            .await?;
-        if exists.is_none() {
+        if !Self::lock_subject(&mut tx, c.subject_id).await? {
             return Err(not_found("subject", c.subject_id));
         }
         if let Some(s) = c.session_id {
-            let ok: Option<i64> =
-                sqlx::query_scalar("SELECT id FROM sessions WHERE id = ? AND subject_id = ?")
+            let ok: Option<i64> = on_tx!(&mut tx, conn => sqlx::query_scalar("SELECT id FROM sessions WHERE id = $1 AND subject_id = $2")
                     .bind(s)
                     .bind(c.subject_id)
-                    .fetch_optional(&mut *tx)
-                    .await?;
+                    .fetch_optional(&mut *conn)
+                    .await)?;
             if ok.is_none() {
                 return Err(not_found("session", s));
             }
         }
-        let next: i64 = sqlx::query_scalar(
-            "SELECT COALESCE(MAX(version), 0) + 1 FROM calibrations WHERE subject_id = ?",
+        let next: i64 = on_tx!(&mut tx, conn => sqlx::query_scalar(
+            "SELECT COALESCE(MAX(version), 0) + 1 FROM calibrations WHERE subject_id = $1",
         )
         .bind(c.subject_id)
-        .fetch_one(&mut *tx)
-        .await?;
-        let id = sqlx::query(
+        .fetch_one(&mut *conn)
+        .await)?;
+        let id: i64 = on_tx!(&mut tx, conn => sqlx::query_scalar(
             "INSERT INTO calibrations (subject_id, version, session_id, source, options, digest, \
-             body, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+             body, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
         )
         .bind(c.subject_id)
         .bind(next)
@@ -103,9 +112,8 @@ impl Store {
         .bind(sha256_hex(c.body.as_bytes()))
         .bind(&c.body)
         .bind(now_ms())
-        .execute(&mut *tx)
-        .await?
-        .last_insert_rowid();
+        .fetch_one(&mut *conn)
+        .await)?;
         Self::claim(
             &mut tx,
             idem,
@@ -119,14 +127,14 @@ impl Store {
     /// A calibration by id, whichever subject it belongs to (callers that take an id from a
     /// request check `subject_id`).
     pub async fn calibration(&self, id: i64) -> Result<CalibrationRow> {
-        let row = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {COLS} FROM calibrations c WHERE c.id = ?"
+        let row: CalibrationRecord = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT {COLS} FROM calibrations c WHERE c.id = $1"
         )))
         .bind(id)
-        .fetch_optional(&self.pool)
-        .await?
+        .fetch_optional(p)
+        .await)?
         .ok_or_else(|| not_found("calibration", id))?;
-        row_from(&row)
+        row_from(row)
     }
 
     /// A subject's calibration by version.
@@ -135,39 +143,39 @@ impl Store {
         subject_id: i64,
         version: i64,
     ) -> Result<CalibrationRow> {
-        let row = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {COLS} FROM calibrations c WHERE c.subject_id = ? AND c.version = ?"
+        let row: CalibrationRecord = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT {COLS} FROM calibrations c WHERE c.subject_id = $1 AND c.version = $2"
         )))
         .bind(subject_id)
         .bind(version)
-        .fetch_optional(&self.pool)
-        .await?
+        .fetch_optional(p)
+        .await)?
         .ok_or_else(|| not_found("calibration version", version))?;
-        row_from(&row)
+        row_from(row)
     }
 
     /// A subject's calibrations, oldest version first (404 for an unknown subject).
     pub async fn calibrations(&self, subject_id: i64) -> Result<Vec<CalibrationRow>> {
         self.subject(subject_id).await?;
-        let rows = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {COLS} FROM calibrations c WHERE c.subject_id = ? ORDER BY c.version"
+        let rows: Vec<CalibrationRecord> = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT {COLS} FROM calibrations c WHERE c.subject_id = $1 ORDER BY c.version"
         )))
         .bind(subject_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(row_from).collect()
+        .fetch_all(p)
+        .await)?;
+        rows.into_iter().map(row_from).collect()
     }
 
     /// The id of the subject's active calibration; `None` until one is activated (404 for an
     /// unknown subject).
     pub async fn active_calibration(&self, subject_id: i64) -> Result<Option<i64>> {
         self.subject(subject_id).await?;
-        Ok(sqlx::query_scalar(
-            "SELECT calibration_id FROM active_calibrations WHERE subject_id = ?",
+        Ok(on_pool!(self, p => sqlx::query_scalar(
+            "SELECT calibration_id FROM active_calibrations WHERE subject_id = $1",
         )
         .bind(subject_id)
-        .fetch_optional(&self.pool)
-        .await?)
+        .fetch_optional(p)
+        .await)?)
     }
 
     /// Makes a calibration of the subject its active one.
@@ -176,16 +184,16 @@ impl Store {
         if c.subject_id != subject_id {
             return Err(not_found("calibration", calibration_id));
         }
-        sqlx::query(
+        on_pool!(self, p => sqlx::query(
             "INSERT INTO active_calibrations (subject_id, calibration_id, updated_at) \
-             VALUES (?, ?, ?) ON CONFLICT (subject_id) DO UPDATE SET \
+             VALUES ($1, $2, $3) ON CONFLICT (subject_id) DO UPDATE SET \
              calibration_id = excluded.calibration_id, updated_at = excluded.updated_at",
         )
         .bind(subject_id)
         .bind(calibration_id)
         .bind(now_ms())
-        .execute(&self.pool)
-        .await?;
+        .execute(p)
+        .await.map(|r| r.rows_affected()))?;
         Ok(())
     }
 
@@ -197,14 +205,14 @@ impl Store {
         session_id: i64,
     ) -> Result<Option<CalibrationRow>> {
         self.session(subject_id, session_id).await?;
-        let row = sqlx::query(AssertSqlSafe(format!(
+        let row: Option<CalibrationRecord> = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
             "SELECT {COLS} FROM session_calibrations sc JOIN calibrations c \
-             ON c.id = sc.calibration_id WHERE sc.session_id = ?"
+             ON c.id = sc.calibration_id WHERE sc.session_id = $1"
         )))
         .bind(session_id)
-        .fetch_optional(&self.pool)
-        .await?;
-        row.as_ref().map(row_from).transpose()
+        .fetch_optional(p)
+        .await)?;
+        row.map(row_from).transpose()
     }
 
     /// Attaches a calibration of the subject to one of its sessions, replacing the one
@@ -216,34 +224,32 @@ impl Store {
         calibration_id: i64,
     ) -> Result<()> {
         let mut tx = self.write_tx().await?;
-        let ok: Option<i64> =
-            sqlx::query_scalar("SELECT id FROM calibrations WHERE id = ? AND subject_id = ?")
+        let ok: Option<i64> = on_tx!(&mut tx, conn => sqlx::query_scalar("SELECT id FROM calibrations WHERE id = $1 AND subject_id = $2")
                 .bind(calibration_id)
                 .bind(subject_id)
-                .fetch_optional(&mut *tx)
-                .await?;
+                .fetch_optional(&mut *conn)
+                .await)?;
         if ok.is_none() {
             return Err(not_found("calibration", calibration_id));
         }
-        let ok: Option<i64> =
-            sqlx::query_scalar("SELECT id FROM sessions WHERE id = ? AND subject_id = ?")
+        let ok: Option<i64> = on_tx!(&mut tx, conn => sqlx::query_scalar("SELECT id FROM sessions WHERE id = $1 AND subject_id = $2")
                 .bind(session_id)
                 .bind(subject_id)
-                .fetch_optional(&mut *tx)
-                .await?;
+                .fetch_optional(&mut *conn)
+                .await)?;
         if ok.is_none() {
             return Err(not_found("session", session_id));
         }
-        sqlx::query(
+        on_tx!(&mut tx, conn => sqlx::query(
             "INSERT INTO session_calibrations (session_id, calibration_id, attached_at) \
-             VALUES (?, ?, ?) ON CONFLICT (session_id) DO UPDATE SET \
+             VALUES ($1, $2, $3) ON CONFLICT (session_id) DO UPDATE SET \
              calibration_id = excluded.calibration_id, attached_at = excluded.attached_at",
         )
         .bind(session_id)
         .bind(calibration_id)
         .bind(now_ms())
-        .execute(&mut *tx)
-        .await?;
+        .execute(&mut *conn)
+        .await.map(|r| r.rows_affected()))?;
         tx.commit().await?;
         Ok(())
     }
@@ -251,11 +257,10 @@ impl Store {
     /// Detaches the session's calibration; not found when none is attached.
     pub async fn detach_calibration(&self, subject_id: i64, session_id: i64) -> Result<()> {
         self.session(subject_id, session_id).await?;
-        let n = sqlx::query("DELETE FROM session_calibrations WHERE session_id = ?")
+        let n = on_pool!(self, p => sqlx::query("DELETE FROM session_calibrations WHERE session_id = $1")
             .bind(session_id)
-            .execute(&self.pool)
-            .await?
-            .rows_affected();
+            .execute(p)
+            .await.map(|r| r.rows_affected()))?;
         if n == 0 {
             return Err(StoreError::NotFound {
                 what: "calibration of session",

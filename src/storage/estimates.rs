@@ -24,10 +24,10 @@
 //! is bit-identical to the answer. Per estimate that is 45 or 85 bytes of data plus a share of
 //! one row and two index entries per block (see BENCHMARKS.md for the measured disk per estimate).
 
-use super::{Result, Store, StoreError, now_ms};
+use super::{Result, Store, StoreError, Tx, now_ms, on_pool, on_tx, placeholders};
 use crate::core::metrics::downsample_indices;
 use serde::{Deserialize, Serialize};
-use sqlx::{AssertSqlSafe, Row};
+use sqlx::AssertSqlSafe;
 use std::collections::HashMap;
 
 /// Bytes per packed estimate in layout 1 (no uncertainty).
@@ -215,6 +215,27 @@ fn est_row(stream_id: &str, subject_id: i64, seq: i64, p: &Packed) -> EstimateRo
     }
 }
 
+/// A bound parameter of a query built at run time.
+#[derive(Clone, Copy, Debug)]
+enum Param {
+    I(i64),
+    F(f64),
+}
+
+/// Binds `$ps` (a slice of [`Param`]) to the query `$q`, in order.
+macro_rules! bind_params {
+    ($q:expr, $ps:expr) => {{
+        let mut q = $q;
+        for p in $ps {
+            q = match *p {
+                Param::I(v) => q.bind(v),
+                Param::F(v) => q.bind(v),
+            };
+        }
+        q
+    }};
+}
+
 /// Where a history query reads: `subject_id`, optionally one stream, optionally `from <= t <= to`.
 struct Range {
     subject_id: i64,
@@ -225,65 +246,87 @@ struct Range {
 }
 
 impl Range {
-    /// The WHERE clause (only the bounds that are given, so SQLite uses the index range).
-    fn clause(&self) -> String {
-        let mut w = String::from("subject_id = ? AND id <= ?");
-        if self.stream.is_some() {
-            w.push_str(" AND stream = ?");
-        }
-        if self.from.is_some() {
-            w.push_str(" AND t_first >= ? AND t_last >= ?");
-        }
-        if self.to.is_some() {
-            w.push_str(" AND t_first <= ?");
-        }
-        w
-    }
-
-    fn bind<'q>(
-        &self,
-        mut q: sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
-    ) -> sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
-        q = q.bind(self.subject_id).bind(self.max_id);
+    /// The WHERE clause (only the bounds that are given, so the database uses the index range)
+    /// and its parameters, `$1` on.
+    fn clause(&self) -> (String, Vec<Param>) {
+        let mut w = String::from("subject_id = $1 AND id <= $2");
+        let mut ps = vec![Param::I(self.subject_id), Param::I(self.max_id)];
         if let Some(s) = self.stream {
-            q = q.bind(s);
+            ps.push(Param::I(s));
+            w.push_str(&format!(" AND stream = ${}", ps.len()));
         }
         if let Some(f) = self.from {
-            q = q.bind(f - MAX_BLOCK_SPAN_S).bind(f);
+            ps.push(Param::F(f - MAX_BLOCK_SPAN_S));
+            ps.push(Param::F(f));
+            w.push_str(&format!(
+                " AND t_first >= ${} AND t_last >= ${}",
+                ps.len() - 1,
+                ps.len()
+            ));
         }
         if let Some(t) = self.to {
-            q = q.bind(t);
+            ps.push(Param::F(t));
+            w.push_str(&format!(" AND t_first <= ${}", ps.len()));
         }
-        q
+        (w, ps)
     }
 
-    /// The condition of a block wholly in range (only the given bounds), with its parameters
-    /// bound by [`Range::bind_interior`] after those of the clause.
-    fn interior(&self) -> String {
+    /// The condition of a block wholly in range (only the given bounds), its parameters numbered
+    /// after the clause's `after`.
+    fn interior(&self, after: usize) -> (String, Vec<Param>) {
+        let (a, b) = (after + 1, after + 2);
         match (self.from, self.to) {
-            (None, None) => "1".into(),
-            (Some(_), None) => "t_first >= ?".into(),
-            (None, Some(_)) => "t_last <= ?".into(),
-            (Some(_), Some(_)) => "(t_first >= ? AND t_last <= ?)".into(),
+            (None, None) => ("TRUE".into(), vec![]),
+            (Some(f), None) => (format!("t_first >= ${a}"), vec![Param::F(f)]),
+            (None, Some(t)) => (format!("t_last <= ${a}"), vec![Param::F(t)]),
+            (Some(f), Some(t)) => (
+                format!("(t_first >= ${a} AND t_last <= ${b})"),
+                vec![Param::F(f), Param::F(t)],
+            ),
         }
-    }
-
-    fn bind_interior<'q>(
-        &self,
-        mut q: sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments>,
-    ) -> sqlx::query::Query<'q, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
-        if let Some(f) = self.from {
-            q = q.bind(f);
-        }
-        if let Some(t) = self.to {
-            q = q.bind(t);
-        }
-        q
     }
 
     fn contains(&self, t: f64) -> bool {
         self.from.is_none_or(|f| t >= f) && self.to.is_none_or(|to| t <= to)
     }
+}
+
+/// A `streams` row as stored.
+#[derive(sqlx::FromRow)]
+struct StreamRecord {
+    id: String,
+    num: i64,
+    subject_id: i64,
+    model_version: i64,
+    closed: bool,
+    initial: Option<String>,
+    durable_seq: i64,
+    checkpoint: Option<String>,
+}
+
+impl From<StreamRecord> for StreamRow {
+    fn from(r: StreamRecord) -> StreamRow {
+        StreamRow {
+            id: r.id,
+            num: r.num,
+            subject_id: r.subject_id,
+            model_version: r.model_version,
+            closed: r.closed,
+            initial: r.initial,
+            durable_seq: r.durable_seq,
+            checkpoint: r.checkpoint,
+        }
+    }
+}
+
+/// The last block of a stream: (stream id, model version, subject, first_seq, n, data).
+type LastBlock = (String, i64, i64, i64, i64, Vec<u8>);
+
+fn last_of(b: LastBlock) -> Result<(EstimateRow, i64)> {
+    let (id, version, subject_id, first, n, data) = b;
+    let e = decode(&data, n as usize)?;
+    let last = e.last().expect("n >= 1");
+    Ok((est_row(&id, subject_id, first + n - 1, last), version))
 }
 
 impl Store {
@@ -295,45 +338,46 @@ impl Store {
         model_version: i64,
         initial: &str,
     ) -> Result<i64> {
-        let num: i64 = sqlx::query_scalar(
-            "INSERT INTO streams (id, subject_id, model_version, created_at, initial, num) \
-             VALUES (?, ?, ?, ?, ?, (SELECT IFNULL(MAX(num), 0) + 1 FROM streams)) RETURNING num",
-        )
-        .bind(id)
-        .bind(subject_id)
-        .bind(model_version)
-        .bind(now_ms())
-        .bind(initial)
-        .fetch_one(&self.pool)
-        .await?;
+        // SQLite numbers under its write lock; PostgreSQL's `num` is an identity column (two
+        // replicas may insert at once).
+        let sql = match self.pool {
+            super::Pool::Sqlite(_) => {
+                "INSERT INTO streams (id, subject_id, model_version, created_at, initial, num) \
+                 VALUES ($1, $2, $3, $4, $5, (SELECT COALESCE(MAX(num), 0) + 1 FROM streams)) \
+                 RETURNING num"
+            }
+            super::Pool::Postgres(_) => {
+                "INSERT INTO streams (id, subject_id, model_version, created_at, initial) \
+                 VALUES ($1, $2, $3, $4, $5) RETURNING num"
+            }
+        };
+        let num: i64 = on_pool!(self, p => sqlx::query_scalar(sql)
+            .bind(id)
+            .bind(subject_id)
+            .bind(model_version)
+            .bind(now_ms())
+            .bind(initial)
+            .fetch_one(p)
+            .await)?;
         Ok(num)
     }
 
     pub async fn stream(&self, id: &str) -> Result<Option<StreamRow>> {
-        let row = sqlx::query(
+        let row: Option<StreamRecord> = on_pool!(self, p => sqlx::query_as(
             "SELECT id, num, subject_id, model_version, closed, initial, durable_seq, checkpoint \
-             FROM streams WHERE id = ?",
+             FROM streams WHERE id = $1",
         )
         .bind(id)
-        .fetch_optional(&self.pool)
-        .await?;
-        Ok(row.map(|r| StreamRow {
-            id: r.get(0),
-            num: r.get(1),
-            subject_id: r.get(2),
-            model_version: r.get(3),
-            closed: r.get::<i64, _>(4) != 0,
-            initial: r.get(5),
-            durable_seq: r.get(6),
-            checkpoint: r.get(7),
-        }))
+        .fetch_optional(p)
+        .await)?;
+        Ok(row.map(StreamRow::from))
     }
 
     pub async fn close_stream(&self, id: &str) -> Result<()> {
-        sqlx::query("UPDATE streams SET closed = 1 WHERE id = ?")
+        on_pool!(self, p => sqlx::query("UPDATE streams SET closed = TRUE WHERE id = $1")
             .bind(id)
-            .execute(&self.pool)
-            .await?;
+            .execute(p)
+            .await.map(|r| r.rows_affected()))?;
         Ok(())
     }
 
@@ -349,22 +393,28 @@ impl Store {
         }
         let mut tx = self.write_tx().await?;
         insert_blocks(&mut tx, blocks).await?;
-        // One UPDATE ... FROM (VALUES ...) per 100 streams (4 parameters each).
+        // One UPDATE ... FROM (VALUES ...) per 100 streams (3 parameters each, after the time).
         let now = now_ms();
         for chunk in checkpoints.chunks(100) {
             let mut sql = String::from(
                 "UPDATE streams SET durable_seq = v.column2, checkpoint = v.column3, \
-                 updated_at = ? FROM (VALUES ",
+                 updated_at = $1 FROM (VALUES ",
             );
             for i in 0..chunk.len() {
-                sql.push_str(if i == 0 { "(?, ?, ?)" } else { ", (?, ?, ?)" });
+                let k = 2 + 3 * i;
+                if i > 0 {
+                    sql.push_str(", ");
+                }
+                sql.push_str(&format!("(${}, ${}, ${})", k, k + 1, k + 2));
             }
             sql.push_str(") AS v WHERE streams.num = v.column1");
-            let mut q = sqlx::query(AssertSqlSafe(sql)).bind(now);
-            for c in chunk {
-                q = q.bind(c.stream).bind(c.seq).bind(&c.state);
-            }
-            q.execute(&mut *tx).await?;
+            on_tx!(&mut tx, c => {
+                let mut q = sqlx::query(AssertSqlSafe(sql)).bind(now);
+                for cp in chunk {
+                    q = q.bind(cp.stream).bind(cp.seq).bind(&cp.state);
+                }
+                q.execute(&mut *c).await.map(|r| r.rows_affected())
+            })?;
         }
         tx.commit().await?;
         Ok(())
@@ -372,46 +422,32 @@ impl Store {
 
     /// The last stored estimate of a stream.
     pub async fn last_estimate_of_stream(&self, stream_id: &str) -> Result<Option<EstimateRow>> {
-        let row = sqlx::query(
-            "SELECT b.subject_id, b.first_seq, b.n, b.data FROM estimate_blocks b \
-             JOIN streams s ON s.num = b.stream WHERE s.id = ? \
+        let row: Option<LastBlock> = on_pool!(self, p => sqlx::query_as(
+            "SELECT s.id, s.model_version, b.subject_id, b.first_seq, b.n, b.data \
+             FROM estimate_blocks b JOIN streams s ON s.num = b.stream WHERE s.id = $1 \
              ORDER BY b.first_seq DESC LIMIT 1",
         )
         .bind(stream_id)
-        .fetch_optional(&self.pool)
-        .await?;
-        let Some(r) = row else { return Ok(None) };
-        let (subject_id, first, n): (i64, i64, i64) = (r.get(0), r.get(1), r.get(2));
-        let data: Vec<u8> = r.get(3);
-        let e = decode(&data, n as usize)?;
-        let last = e.last().expect("n >= 1");
-        Ok(Some(est_row(stream_id, subject_id, first + n - 1, last)))
+        .fetch_optional(p)
+        .await)?;
+        Ok(row.map(last_of).transpose()?.map(|(e, _)| e))
     }
 
     /// The last durable estimate of every subject (of its most recently written stream), with
     /// the stream's model version. One index lookup per subject, not a scan of the history.
     pub async fn latest_estimates(&self) -> Result<Vec<(EstimateRow, i64)>> {
-        let rows = sqlx::query(
+        let rows: Vec<LastBlock> = on_pool!(self, p => sqlx::query_as(
             "SELECT s.id, s.model_version, b.subject_id, b.first_seq, b.n, b.data \
              FROM subjects j \
-             JOIN streams s ON s.rowid = (SELECT rowid FROM streams WHERE subject_id = j.id \
-                 AND updated_at IS NOT NULL ORDER BY updated_at DESC, rowid DESC LIMIT 1) \
+             JOIN streams s ON s.num = (SELECT num FROM streams WHERE subject_id = j.id \
+                 AND updated_at IS NOT NULL ORDER BY updated_at DESC, num DESC LIMIT 1) \
              JOIN estimate_blocks b ON b.id = (SELECT id FROM estimate_blocks \
                  WHERE stream = s.num ORDER BY first_seq DESC LIMIT 1) \
              ORDER BY j.id",
         )
-        .fetch_all(&self.pool)
-        .await?;
-        let mut out = Vec::with_capacity(rows.len());
-        for r in &rows {
-            let (id, version, subject_id, first, n): (String, i64, i64, i64, i64) =
-                (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4));
-            let data: Vec<u8> = r.get(5);
-            let e = decode(&data, n as usize)?;
-            let last = e.last().expect("n >= 1");
-            out.push((est_row(&id, subject_id, first + n - 1, last), version));
-        }
-        Ok(out)
+        .fetch_all(p)
+        .await)?;
+        rows.into_iter().map(last_of).collect()
     }
 
     /// A subject's estimates with `from <= t <= to` (each bound optional), optionally of one
@@ -421,9 +457,9 @@ impl Store {
     /// Served by the covering index `(subject_id, t_first, t_last, n, stream)`: the total is a sum
     /// over index entries (blocks wholly inside the range) plus the estimates of the few blocks
     /// that straddle a bound; a window sum picks the blocks that hold the answer, and only those
-    /// are read. Memory is bounded
-    /// by what is picked and the straddling blocks, not by the history's length; the count and
-    /// the rows read the same blocks (those up to the largest block id at the start).
+    /// are read. Memory is bounded by what is picked and the straddling blocks, not by the
+    /// history's length; the count and the rows read the same blocks (those up to the largest
+    /// block id at the start).
     pub async fn track(
         &self,
         subject_id: i64,
@@ -432,15 +468,15 @@ impl Store {
         to: Option<f64>,
         max_points: usize,
     ) -> Result<(usize, Vec<EstimateRow>)> {
-        use futures_util::TryStreamExt;
         let stream = match stream_id {
             Some(id) => {
-                let num: Option<i64> =
-                    sqlx::query_scalar("SELECT num FROM streams WHERE id = ? AND subject_id = ?")
-                        .bind(id)
-                        .bind(subject_id)
-                        .fetch_optional(&self.pool)
-                        .await?;
+                let num: Option<i64> = on_pool!(self, p => sqlx::query_scalar(
+                    "SELECT num FROM streams WHERE id = $1 AND subject_id = $2",
+                )
+                .bind(id)
+                .bind(subject_id)
+                .fetch_optional(p)
+                .await)?;
                 match num {
                     Some(n) => Some(n),
                     None => return Ok((0, Vec::new())),
@@ -448,9 +484,11 @@ impl Store {
             }
             None => None,
         };
-        let max_id: Option<i64> = sqlx::query_scalar("SELECT MAX(id) FROM estimate_blocks")
-            .fetch_one(&self.pool)
-            .await?;
+        let max_id: Option<i64> = on_pool!(self, p => sqlx::query_scalar(
+            "SELECT MAX(id) FROM estimate_blocks",
+        )
+        .fetch_one(p)
+        .await)?;
         let Some(max_id) = max_id else {
             return Ok((0, Vec::new()));
         };
@@ -461,30 +499,30 @@ impl Store {
             to,
             max_id,
         };
-        let w = range.clause();
-        // The count: SQLite sums n over the blocks wholly in range (an index-only aggregate); the
-        // few blocks that straddle a bound are read and counted estimate by estimate.
-        let interior = range.interior();
-        let sum_sql =
-            format!("SELECT COALESCE(SUM(n), 0) FROM estimate_blocks WHERE {w} AND {interior}");
-        let inner: i64 = range
-            .bind_interior(range.bind(sqlx::query(AssertSqlSafe(sum_sql))))
-            .fetch_one(&self.pool)
-            .await?
-            .get(0);
+        let (w, wp) = range.clause();
+        // The count: the database sums n over the blocks wholly in range (an index-only
+        // aggregate); the few blocks that straddle a bound are read and counted estimate by
+        // estimate.
+        let (interior, ip) = range.interior(wp.len());
+        let params: Vec<Param> = wp.iter().chain(ip.iter()).copied().collect();
+        let sum_sql = format!(
+            "SELECT CAST(COALESCE(SUM(n), 0) AS BIGINT) FROM estimate_blocks \
+             WHERE {w} AND {interior}"
+        );
+        let inner: i64 = on_pool!(self, p => bind_params!(
+            sqlx::query_scalar(AssertSqlSafe(sum_sql)), &params)
+            .fetch_one(p)
+            .await)?;
         let mut total = inner as usize;
         let mut straddling: HashMap<i64, Vec<usize>> = HashMap::new();
         // Estimates of the straddling blocks outside the range (C below).
         let mut short = 0usize;
         if range.from.is_some() || range.to.is_some() {
             let edge_sql = format!("SELECT id FROM estimate_blocks WHERE {w} AND NOT ({interior})");
-            let edge: Vec<i64> = range
-                .bind_interior(range.bind(sqlx::query(AssertSqlSafe(edge_sql))))
-                .fetch_all(&self.pool)
-                .await?
-                .iter()
-                .map(|r| r.get(0))
-                .collect();
+            let edge: Vec<i64> = on_pool!(self, p => bind_params!(
+                sqlx::query_scalar(AssertSqlSafe(edge_sql)), &params)
+                .fetch_all(p)
+                .await)?;
             for (id, _, _, est) in self.blocks_by_id(&edge).await? {
                 let inside: Vec<usize> = (0..est.len())
                     .filter(|&i| range.contains(est[i].t))
@@ -498,72 +536,9 @@ impl Store {
         if wanted.is_empty() {
             return Ok((total, Vec::new()));
         }
-        // Which block (and which of its in-range estimates) holds each wanted index. SQLite sums
-        // the blocks' n in order (`cum`) and returns only the blocks that may hold a wanted
-        // index, plus every straddling block: with `corr` the out-of-range estimates of the
-        // straddling blocks before it, a block holds the in-range indices from cum - n - corr
-        // on, inside [cum - n - C, cum) for C = `short`. The wanted indices are
-        // downsample_indices' p_k = (k span + h) / steps (integer division), and the smallest k
-        // with p_k >= a is ceil((a steps - h) / span); the block may hold one iff that k < m
-        // and its p_k < cum.
-        let mut need: Vec<(i64, Vec<usize>)> = Vec::new();
-        {
-            let all = wanted.len() == total;
-            let m = wanted.len() as i64;
-            let span = total as i64 - 1;
-            let steps = (m - 1).max(1);
-            let h = steps / 2;
-            let c = short as i64;
-            let filter = if all {
-                "1".to_string()
-            } else {
-                let k0 = format!(
-                    "((MAX(MAX(cum - n - {c}, 0) * {steps} - {h}, 0) + {span} - 1) / {span})"
-                );
-                format!("({k0} < {m} AND ({k0} * {span} + {h}) / {steps} < cum)")
-            };
-            let ids: Vec<String> = straddling.keys().map(|i| i.to_string()).collect();
-            let sql = format!(
-                "SELECT id, n, cum FROM (SELECT id, n, SUM(n) OVER (ORDER BY subject_id, t_first, \
-                 t_last, n, stream, id ROWS UNBOUNDED PRECEDING) AS cum \
-                 FROM estimate_blocks WHERE {w}) WHERE {filter} OR id IN ({}) ORDER BY cum",
-                if ids.is_empty() {
-                    "NULL".to_string()
-                } else {
-                    ids.join(", ")
-                }
-            );
-            let mut rows = range
-                .bind(sqlx::query(AssertSqlSafe(sql)))
-                .fetch(&self.pool);
-            let mut next = wanted.iter().copied().peekable();
-            let mut corr = 0usize;
-            while next.peek().is_some() {
-                let Some(r) = rows.try_next().await? else {
-                    break;
-                };
-                let (id, n, cum): (i64, i64, i64) = (r.get(0), r.get(1), r.get(2));
-                let base = cum as usize - n as usize - corr;
-                let k = match straddling.get(&id) {
-                    Some(inside) => {
-                        corr += n as usize - inside.len();
-                        inside.len()
-                    }
-                    None => n as usize,
-                };
-                let mut here = Vec::new();
-                while let Some(&i) = next.peek() {
-                    if i >= base + k {
-                        break;
-                    }
-                    here.push(i - base);
-                    next.next();
-                }
-                if !here.is_empty() {
-                    need.push((id, here));
-                }
-            }
-        }
+        let need = self
+            .blocks_holding(&w, &wp, &wanted, total, short, &straddling)
+            .await?;
         let mut out = Vec::with_capacity(wanted.len());
         let mut names: HashMap<i64, String> = HashMap::new();
         for chunk in need.chunks(256) {
@@ -577,10 +552,12 @@ impl Store {
             for (id, offsets) in chunk {
                 let (stream, first, est) = &blocks[id];
                 if !names.contains_key(stream) {
-                    let name: String = sqlx::query_scalar("SELECT id FROM streams WHERE num = ?")
-                        .bind(stream)
-                        .fetch_one(&self.pool)
-                        .await?;
+                    let name: String = on_pool!(self, p => sqlx::query_scalar(
+                        "SELECT id FROM streams WHERE num = $1",
+                    )
+                    .bind(stream)
+                    .fetch_one(p)
+                    .await)?;
                     names.insert(*stream, name);
                 }
                 let name = &names[stream];
@@ -597,87 +574,172 @@ impl Store {
         Ok((total, out))
     }
 
+    /// Which block (and which of its in-range estimates) holds each wanted index of a history
+    /// query: `(block id, offsets among its in-range estimates)`, in order.
+    ///
+    /// The database sums the blocks' n in order (`cum`) and returns only the blocks that may hold
+    /// a wanted index, plus every straddling block: with `corr` the out-of-range estimates of the
+    /// straddling blocks before it, a block holds the in-range indices from cum - n - corr on,
+    /// inside [cum - n - C, cum) for C = `short`. The wanted indices are downsample_indices'
+    /// p_k = (k span + h) / steps (integer division), and the smallest k with p_k >= a is
+    /// ceil((a steps - h) / span); the block may hold one iff that k < m and its p_k < cum. So
+    /// at most `wanted.len()` blocks and the straddling ones come back.
+    async fn blocks_holding(
+        &self,
+        w: &str,
+        wp: &[Param],
+        wanted: &[usize],
+        total: usize,
+        short: usize,
+        straddling: &HashMap<i64, Vec<usize>>,
+    ) -> Result<Vec<(i64, Vec<usize>)>> {
+        let all = wanted.len() == total;
+        let m = wanted.len() as i64;
+        let span = total as i64 - 1;
+        let steps = (m - 1).max(1);
+        let h = steps / 2;
+        let c = short as i64;
+        // The two-argument maximum: SQLite's scalar MAX, PostgreSQL's GREATEST.
+        let g = match self.pool {
+            super::Pool::Sqlite(_) => "MAX",
+            super::Pool::Postgres(_) => "GREATEST",
+        };
+        let filter = if all {
+            "TRUE".to_string()
+        } else {
+            let k0 =
+                format!("(({g}({g}(cum - n - {c}, 0) * {steps} - {h}, 0) + {span} - 1) / {span})");
+            format!("({k0} < {m} AND ({k0} * {span} + {h}) / {steps} < cum)")
+        };
+        let ids: Vec<String> = straddling.keys().map(|i| i.to_string()).collect();
+        let sql = format!(
+            "SELECT id, n, cum FROM (SELECT id, n, CAST(SUM(n) OVER (ORDER BY subject_id, \
+             t_first, t_last, n, stream, id ROWS UNBOUNDED PRECEDING) AS BIGINT) AS cum \
+             FROM estimate_blocks WHERE {w}) AS ranked WHERE {filter} OR id IN ({}) ORDER BY cum",
+            if ids.is_empty() {
+                "NULL".to_string()
+            } else {
+                ids.join(", ")
+            }
+        );
+        let rows: Vec<(i64, i64, i64)> = on_pool!(self, p => bind_params!(
+            sqlx::query_as(AssertSqlSafe(sql)), wp)
+            .fetch_all(p)
+            .await)?;
+        let mut need = Vec::new();
+        let mut next = wanted.iter().copied().peekable();
+        let mut corr = 0usize;
+        for (id, n, cum) in rows {
+            if next.peek().is_none() {
+                break;
+            }
+            let base = cum as usize - n as usize - corr;
+            let k = match straddling.get(&id) {
+                Some(inside) => {
+                    corr += n as usize - inside.len();
+                    inside.len()
+                }
+                None => n as usize,
+            };
+            let mut here = Vec::new();
+            while let Some(&i) = next.peek() {
+                if i >= base + k {
+                    break;
+                }
+                here.push(i - base);
+                next.next();
+            }
+            if !here.is_empty() {
+                need.push((id, here));
+            }
+        }
+        Ok(need)
+    }
+
     /// Blocks by id: (id, stream num, first_seq, estimates).
     async fn blocks_by_id(&self, ids: &[i64]) -> Result<Vec<(i64, i64, i64, Vec<Packed>)>> {
         let mut out = Vec::with_capacity(ids.len());
         for chunk in ids.chunks(256) {
-            let mut sql = String::from(
-                "SELECT id, stream, first_seq, n, data FROM estimate_blocks WHERE id IN (",
+            let sql = format!(
+                "SELECT id, stream, first_seq, n, data FROM estimate_blocks WHERE id IN ({})",
+                placeholders(1, chunk.len())
             );
-            for i in 0..chunk.len() {
-                sql.push_str(if i == 0 { "?" } else { ", ?" });
-            }
-            sql.push(')');
-            let mut q = sqlx::query(AssertSqlSafe(sql));
-            for id in chunk {
-                q = q.bind(id);
-            }
-            for r in q.fetch_all(&self.pool).await? {
-                let n: i64 = r.get(3);
-                let data: Vec<u8> = r.get(4);
-                out.push((r.get(0), r.get(1), r.get(2), decode(&data, n as usize)?));
+            let rows: Vec<(i64, i64, i64, i64, Vec<u8>)> = on_pool!(self, p => {
+                let mut q = sqlx::query_as(AssertSqlSafe(sql));
+                for id in chunk {
+                    q = q.bind(id);
+                }
+                q.fetch_all(p).await
+            })?;
+            for (id, stream, first, n, data) in rows {
+                out.push((id, stream, first, decode(&data, n as usize)?));
             }
         }
         Ok(out)
     }
 
     /// Converts the estimates of schema version 1 (one row each, table `estimates`) into blocks
-    /// and drops that table, in one transaction. Nothing to do once it is gone.
+    /// and drops that table, in one transaction. Nothing to do once it is gone (and never on
+    /// PostgreSQL, whose schema starts with blocks).
     pub(super) async fn convert_legacy_estimates(&self) -> Result<u64> {
+        let super::Pool::Sqlite(pool) = &self.pool else {
+            return Ok(0);
+        };
         let exists: Option<String> = sqlx::query_scalar(
             "SELECT name FROM sqlite_master WHERE type = 'table' AND name = 'estimates'",
         )
-        .fetch_optional(&self.pool)
+        .fetch_optional(pool)
         .await?;
         if exists.is_none() {
             return Ok(0);
         }
         let mut tx = self.write_tx().await?;
-        let streams: Vec<(String, i64, i64)> = sqlx::query_as(
+        let streams: Vec<(String, i64, i64)> = on_tx!(&mut tx, c => sqlx::query_as(
             "SELECT s.id, s.num, s.subject_id FROM streams s \
              WHERE EXISTS (SELECT 1 FROM estimates e WHERE e.stream_id = s.id) ORDER BY s.num",
         )
-        .fetch_all(&mut *tx)
-        .await?;
+        .fetch_all(&mut *c)
+        .await)?;
         let mut converted = 0u64;
+        type Legacy = (i64, f64, f64, f64, f64, f64, Option<i64>, i64);
         for (id, num, subject_id) in streams {
             let mut after = -1i64;
             loop {
-                let rows = sqlx::query(
+                let rows: Vec<Legacy> = on_tx!(&mut tx, c => sqlx::query_as(
                     "SELECT seq, t, x, y, z, heading, cluster, gap FROM estimates \
-                     WHERE stream_id = ? AND seq > ? ORDER BY seq LIMIT 25600",
+                     WHERE stream_id = $1 AND seq > $2 ORDER BY seq LIMIT 25600",
                 )
                 .bind(&id)
                 .bind(after)
-                .fetch_all(&mut *tx)
-                .await?;
+                .fetch_all(&mut *c)
+                .await)?;
                 let Some(last) = rows.last() else { break };
-                after = last.get(0);
+                after = last.0;
                 let mut cut = BlockCutter::new(num, subject_id);
-                for r in &rows {
+                for &(seq, t, x, y, z, heading, cluster, gap) in &rows {
                     let p = Packed {
-                        t: r.get(1),
-                        x: r.get(2),
-                        y: r.get(3),
-                        z: r.get(4),
-                        heading: r.get(5),
-                        cluster: r.get::<Option<i64>, _>(6).map(|c| c as u32),
-                        gap: r.get::<i64, _>(7) != 0,
+                        t,
+                        x,
+                        y,
+                        z,
+                        heading,
+                        cluster: cluster.map(|c| c as u32),
+                        gap: gap != 0,
                         ..Packed::default()
                     };
-                    cut.push(r.get(0), p);
+                    cut.push(seq, p);
                 }
                 converted += rows.len() as u64;
                 insert_blocks(&mut tx, &cut.finish()).await?;
             }
-            sqlx::query("UPDATE streams SET updated_at = created_at WHERE num = ?")
-                .bind(num)
-                .execute(&mut *tx)
-                .await?;
+            on_tx!(&mut tx, c => sqlx::query(
+                "UPDATE streams SET updated_at = created_at WHERE num = $1",
+            )
+            .bind(num)
+            .execute(&mut *c)
+            .await.map(|r| r.rows_affected()))?;
         }
-        sqlx::query("DROP TABLE estimates")
-            .execute(&mut *tx)
-            .await?;
+        on_tx!(&mut tx, c => sqlx::query("DROP TABLE estimates").execute(&mut *c).await.map(|r| r.rows_affected()))?;
         tx.commit().await?;
         if converted > 0 {
             tracing::info!(
@@ -689,35 +751,51 @@ impl Store {
     }
 }
 
-/// Multi-row inserts of up to 100 blocks (7 parameters each).
-async fn insert_blocks(
-    tx: &mut sqlx::Transaction<'static, sqlx::Sqlite>,
-    blocks: &[BlockWrite],
-) -> Result<()> {
+/// Multi-row inserts of up to 100 blocks (7 parameters each). PostgreSQL fills `written_at`
+/// (the partition key) by its default, the time of the insert.
+async fn insert_blocks(tx: &mut Tx, blocks: &[BlockWrite]) -> Result<()> {
     for chunk in blocks.chunks(100) {
         let mut sql = String::from(
             "INSERT INTO estimate_blocks (stream, first_seq, n, subject_id, t_first, t_last, data) \
              VALUES ",
         );
         for i in 0..chunk.len() {
-            sql.push_str(if i == 0 { "" } else { ", " });
-            sql.push_str("(?, ?, ?, ?, ?, ?, ?)");
+            let k = 1 + 7 * i;
+            if i > 0 {
+                sql.push_str(", ");
+            }
+            sql.push_str(&format!(
+                "(${}, ${}, ${}, ${}, ${}, ${}, ${})",
+                k,
+                k + 1,
+                k + 2,
+                k + 3,
+                k + 4,
+                k + 5,
+                k + 6
+            ));
         }
-        let mut q = sqlx::query(AssertSqlSafe(sql));
+        let mut rows = Vec::with_capacity(chunk.len());
         for b in chunk {
             let (Some(first), Some(last)) = (b.estimates.first(), b.estimates.last()) else {
                 return Err(StoreError::Conflict("an empty estimate block".into()));
             };
-            q = q
-                .bind(b.stream)
-                .bind(b.first_seq)
-                .bind(b.estimates.len() as i64)
-                .bind(b.subject_id)
-                .bind(first.t)
-                .bind(last.t)
-                .bind(encode(&b.estimates));
+            rows.push((b, first.t, last.t, encode(&b.estimates)));
         }
-        q.execute(&mut **tx).await?;
+        on_tx!(tx, c => {
+            let mut q = sqlx::query(AssertSqlSafe(sql));
+            for (b, t_first, t_last, data) in &rows {
+                q = q
+                    .bind(b.stream)
+                    .bind(b.first_seq)
+                    .bind(b.estimates.len() as i64)
+                    .bind(b.subject_id)
+                    .bind(*t_first)
+                    .bind(*t_last)
+                    .bind(data.as_slice());
+            }
+            q.execute(&mut *c).await.map(|r| r.rows_affected())
+        })?;
     }
     Ok(())
 }

@@ -13,18 +13,32 @@ pub struct EvaluationRow {
     pub created_at: i64,
 }
 
-impl Store {
-    pub(super) fn evaluation_from(row: &sqlx::sqlite::SqliteRow) -> Result<EvaluationRow> {
+/// An `evaluations` row as stored.
+#[derive(sqlx::FromRow)]
+struct EvaluationRecord {
+    id: i64,
+    subject_id: i64,
+    model_version: i64,
+    request: String,
+    result: String,
+    created_at: i64,
+}
+
+impl TryFrom<EvaluationRecord> for EvaluationRow {
+    type Error = StoreError;
+    fn try_from(r: EvaluationRecord) -> Result<EvaluationRow> {
         Ok(EvaluationRow {
-            id: row.get(0),
-            subject_id: row.get(1),
-            model_version: row.get(2),
-            request: json_col(row.get::<&str, _>(3))?,
-            result: json_col(row.get::<&str, _>(4))?,
-            created_at: row.get(5),
+            id: r.id,
+            subject_id: r.subject_id,
+            model_version: r.model_version,
+            request: json_col(&r.request)?,
+            result: json_col(&r.result)?,
+            created_at: r.created_at,
         })
     }
+}
 
+impl Store {
     pub async fn insert_evaluation(
         &self,
         subject_id: i64,
@@ -34,45 +48,44 @@ impl Store {
         idem: Option<&IdemClaim>,
     ) -> Result<EvaluationRow> {
         let mut tx = self.write_tx().await?;
-        let id = sqlx::query(
+        let id: i64 = on_tx!(&mut tx, c => sqlx::query_scalar(
             "INSERT INTO evaluations (subject_id, model_version, request, result, created_at) \
-             VALUES (?, ?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4, $5) RETURNING id",
         )
         .bind(subject_id)
         .bind(model_version)
         .bind(request.to_string())
         .bind(result.to_string())
         .bind(now_ms())
-        .execute(&mut *tx)
-        .await?
-        .last_insert_rowid();
+        .fetch_one(&mut *c)
+        .await)?;
         Self::claim(&mut tx, idem, serde_json::json!({ "evaluation_id": id })).await?;
         tx.commit().await?;
         self.evaluation(id).await
     }
 
     pub async fn evaluation(&self, id: i64) -> Result<EvaluationRow> {
-        let row = sqlx::query(
+        let row: EvaluationRecord = on_pool!(self, p => sqlx::query_as(
             "SELECT id, subject_id, model_version, request, result, created_at \
-             FROM evaluations WHERE id = ?",
+             FROM evaluations WHERE id = $1",
         )
         .bind(id)
-        .fetch_optional(&self.pool)
-        .await?
+        .fetch_optional(p)
+        .await)?
         .ok_or_else(|| not_found("evaluation", id))?;
-        Self::evaluation_from(&row)
+        row.try_into()
     }
 
     /// A subject's evaluations, oldest first.
     pub async fn evaluations(&self, subject_id: i64) -> Result<Vec<EvaluationRow>> {
         self.subject(subject_id).await?;
-        let rows = sqlx::query(
+        let rows: Vec<EvaluationRecord> = on_pool!(self, p => sqlx::query_as(
             "SELECT id, subject_id, model_version, request, result, created_at \
-             FROM evaluations WHERE subject_id = ? ORDER BY id",
+             FROM evaluations WHERE subject_id = $1 ORDER BY id",
         )
         .bind(subject_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(Self::evaluation_from).collect()
+        .fetch_all(p)
+        .await)?;
+        rows.into_iter().map(EvaluationRow::try_from).collect()
     }
 }

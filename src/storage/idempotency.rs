@@ -25,10 +25,20 @@ pub struct IdemRecord {
     pub response: Option<(u16, String)>,
 }
 
+/// An `idempotency` row as stored.
+#[derive(sqlx::FromRow)]
+struct IdemRecordRow {
+    route: String,
+    fingerprint: String,
+    resource: Option<String>,
+    status: Option<i64>,
+    response: Option<String>,
+}
+
 impl Store {
     /// Records an idempotency claim with what the transaction created.
     pub(super) async fn claim(
-        tx: &mut sqlx::Transaction<'static, sqlx::Sqlite>,
+        tx: &mut Tx,
         claim: Option<&IdemClaim>,
         mut resource: serde_json::Value,
     ) -> Result<()> {
@@ -38,9 +48,9 @@ impl Store {
                 r.insert(k.clone(), v.clone());
             }
         }
-        let res = sqlx::query(
+        let res = on_tx!(tx, conn => sqlx::query(
             "INSERT INTO idempotency (token_id, key, route, fingerprint, resource, created_at) \
-             VALUES (?, ?, ?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4, $5, $6)",
         )
         .bind(c.token_id)
         .bind(&c.key)
@@ -48,8 +58,8 @@ impl Store {
         .bind(&c.fingerprint)
         .bind(resource.to_string())
         .bind(now_ms())
-        .execute(&mut **tx)
-        .await;
+        .execute(&mut *conn)
+        .await.map(|r| r.rows_affected()));
         match res {
             Ok(_) => Ok(()),
             Err(sqlx::Error::Database(d)) if d.is_unique_violation() => Err(StoreError::KeyTaken),
@@ -59,23 +69,20 @@ impl Store {
 
     /// The record of an idempotency key of a token.
     pub async fn idem_record(&self, token_id: i64, key: &str) -> Result<Option<IdemRecord>> {
-        let row = sqlx::query(
+        let row: Option<IdemRecordRow> = on_pool!(self, p => sqlx::query_as(
             "SELECT route, fingerprint, resource, status, response FROM idempotency \
-             WHERE token_id = ? AND key = ?",
+             WHERE token_id = $1 AND key = $2",
         )
         .bind(token_id)
         .bind(key)
-        .fetch_optional(&self.pool)
-        .await?;
+        .fetch_optional(p)
+        .await)?;
         let Some(r) = row else { return Ok(None) };
-        let resource: Option<String> = r.get(2);
-        let status: Option<i64> = r.get(3);
-        let response: Option<String> = r.get(4);
         Ok(Some(IdemRecord {
-            route: r.get(0),
-            fingerprint: r.get(1),
-            resource: resource.as_deref().map(json_col).transpose()?,
-            response: status.zip(response).map(|(s, b)| (s as u16, b)),
+            route: r.route,
+            fingerprint: r.fingerprint,
+            resource: r.resource.as_deref().map(json_col).transpose()?,
+            response: r.status.zip(r.response).map(|(s, b)| (s as u16, b)),
         }))
     }
 
@@ -87,25 +94,26 @@ impl Store {
         status: u16,
         body: &str,
     ) -> Result<()> {
-        sqlx::query(
-            "UPDATE idempotency SET status = ?, response = ? WHERE token_id = ? AND key = ? \
+        on_pool!(self, p => sqlx::query(
+            "UPDATE idempotency SET status = $1, response = $2 WHERE token_id = $3 AND key = $4 \
              AND status IS NULL",
         )
         .bind(status as i64)
         .bind(body)
         .bind(token_id)
         .bind(key)
-        .execute(&self.pool)
-        .await?;
+        .execute(p)
+        .await.map(|r| r.rows_affected()))?;
         Ok(())
     }
 
     /// Forgets idempotency records older than `max_age_ms`.
     pub async fn idem_purge(&self, max_age_ms: i64) -> Result<u64> {
-        Ok(sqlx::query("DELETE FROM idempotency WHERE created_at < ?")
+        Ok(
+            on_pool!(self, p => sqlx::query("DELETE FROM idempotency WHERE created_at < $1")
             .bind(now_ms() - max_age_ms)
-            .execute(&self.pool)
-            .await?
-            .rows_affected())
+            .execute(p)
+            .await.map(|r| r.rows_affected()))?,
+        )
     }
 }

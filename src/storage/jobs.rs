@@ -55,24 +55,42 @@ pub struct JobRow {
     pub updated_at: i64,
 }
 
-impl Store {
-    const JOB_COLS: &'static str = "id, subject_id, status, progress, stage, error, request, \
-         model_version, created_at, updated_at";
+/// A `jobs` row as stored.
+#[derive(sqlx::FromRow)]
+pub(super) struct JobRecord {
+    id: i64,
+    subject_id: i64,
+    status: String,
+    progress: f64,
+    stage: Option<String>,
+    error: Option<String>,
+    request: String,
+    model_version: Option<i64>,
+    created_at: i64,
+    updated_at: i64,
+}
 
-    pub(super) fn job_from(row: &sqlx::sqlite::SqliteRow) -> Result<JobRow> {
+impl TryFrom<JobRecord> for JobRow {
+    type Error = StoreError;
+    fn try_from(r: JobRecord) -> Result<JobRow> {
         Ok(JobRow {
-            id: row.get(0),
-            subject_id: row.get(1),
-            status: row.get::<&str, _>(2).parse()?,
-            progress: row.get(3),
-            stage: row.get(4),
-            error: row.get(5),
-            request: json_col(row.get::<&str, _>(6))?,
-            model_version: row.get(7),
-            created_at: row.get(8),
-            updated_at: row.get(9),
+            id: r.id,
+            subject_id: r.subject_id,
+            status: r.status.parse()?,
+            progress: r.progress,
+            stage: r.stage,
+            error: r.error,
+            request: json_col(&r.request)?,
+            model_version: r.model_version,
+            created_at: r.created_at,
+            updated_at: r.updated_at,
         })
     }
+}
+
+impl Store {
+    const JOB_COLS: &'static str = "id, subject_id, status, progress, stage, error, \
+         request, model_version, created_at, updated_at";
 
     pub async fn create_job(
         &self,
@@ -82,43 +100,42 @@ impl Store {
     ) -> Result<JobRow> {
         let now = now_ms();
         let mut tx = self.write_tx().await?;
-        let id = sqlx::query(
+        let id: i64 = on_tx!(&mut tx, c => sqlx::query_scalar(
             "INSERT INTO jobs (subject_id, status, request, created_at, updated_at) \
-             VALUES (?, 'queued', ?, ?, ?)",
+             VALUES ($1, 'queued', $2, $3, $4) RETURNING id",
         )
         .bind(subject_id)
         .bind(request.to_string())
         .bind(now)
         .bind(now)
-        .execute(&mut *tx)
-        .await?
-        .last_insert_rowid();
+        .fetch_one(&mut *c)
+        .await)?;
         Self::claim(&mut tx, idem, serde_json::json!({ "job_id": id })).await?;
         tx.commit().await?;
         self.job(id).await
     }
 
     pub async fn job(&self, id: i64) -> Result<JobRow> {
-        let row = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {} FROM jobs WHERE id = ?",
+        let row: JobRecord = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT {} FROM jobs WHERE id = $1",
             Self::JOB_COLS
         )))
         .bind(id)
-        .fetch_optional(&self.pool)
-        .await?
+        .fetch_optional(p)
+        .await)?
         .ok_or_else(|| not_found("job", id))?;
-        Self::job_from(&row)
+        row.try_into()
     }
 
     /// Jobs not finished (queued or running), oldest first.
     pub async fn unfinished_jobs(&self) -> Result<Vec<JobRow>> {
-        let rows = sqlx::query(AssertSqlSafe(format!(
+        let rows: Vec<JobRecord> = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
             "SELECT {} FROM jobs WHERE status IN ('queued', 'running') ORDER BY id",
             Self::JOB_COLS
         )))
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(Self::job_from).collect()
+        .fetch_all(p)
+        .await)?;
+        rows.into_iter().map(JobRow::try_from).collect()
     }
 
     /// Records a job's state.
@@ -131,9 +148,9 @@ impl Store {
         error: Option<&str>,
         model_version: Option<i64>,
     ) -> Result<()> {
-        sqlx::query(
-            "UPDATE jobs SET status = ?, progress = ?, stage = ?, error = ?, model_version = ?, \
-             updated_at = ? WHERE id = ?",
+        on_pool!(self, p => sqlx::query(
+            "UPDATE jobs SET status = $1, progress = $2, stage = $3, error = $4, model_version = $5, \
+             updated_at = $6 WHERE id = $7",
         )
         .bind(status.as_str())
         .bind(progress)
@@ -142,8 +159,8 @@ impl Store {
         .bind(model_version)
         .bind(now_ms())
         .bind(id)
-        .execute(&self.pool)
-        .await?;
+        .execute(p)
+        .await.map(|r| r.rows_affected()))?;
         Ok(())
     }
 }

@@ -16,29 +16,70 @@ pub struct ModelRow {
     pub created_at: i64,
 }
 
+/// A `models` row as stored, without the body.
+#[derive(sqlx::FromRow)]
+struct ModelRecord {
+    id: i64,
+    subject_id: i64,
+    version: i64,
+    params: String,
+    summary: String,
+    digest: String,
+    job_id: Option<i64>,
+    created_at: i64,
+}
+
+impl ModelRecord {
+    fn into_row(self, session_ids: Vec<i64>) -> Result<ModelRow> {
+        Ok(ModelRow {
+            id: self.id,
+            subject_id: self.subject_id,
+            version: self.version,
+            params: json_col(&self.params)?,
+            summary: json_col(&self.summary)?,
+            digest: self.digest,
+            session_ids,
+            job_id: self.job_id,
+            created_at: self.created_at,
+        })
+    }
+}
+
 impl Store {
-    pub(super) async fn model_sessions(&self, model_id: i64) -> Result<Vec<i64>> {
-        Ok(sqlx::query_scalar(
-            "SELECT session_id FROM model_sessions WHERE model_id = ? ORDER BY position",
-        )
-        .bind(model_id)
-        .fetch_all(&self.pool)
-        .await?)
+    /// The sessions of the given models (by model id, each in training order), in one query.
+    async fn model_sessions(&self, model_ids: &[i64]) -> Result<HashMap<i64, Vec<i64>>> {
+        let mut out: HashMap<i64, Vec<i64>> = HashMap::new();
+        for chunk in model_ids.chunks(500) {
+            let sql = format!(
+                "SELECT model_id, session_id FROM model_sessions WHERE model_id IN ({}) \
+                 ORDER BY model_id, position",
+                placeholders(1, chunk.len())
+            );
+            let rows: Vec<(i64, i64)> = on_pool!(self, p => {
+                let mut q = sqlx::query_as(AssertSqlSafe(sql));
+                for id in chunk {
+                    q = q.bind(id);
+                }
+                q.fetch_all(p).await
+            })?;
+            for (m, s) in rows {
+                out.entry(m).or_default().push(s);
+            }
+        }
+        Ok(out)
     }
 
-    pub(super) async fn model_from(&self, row: &sqlx::sqlite::SqliteRow) -> Result<ModelRow> {
-        let id: i64 = row.get(0);
-        Ok(ModelRow {
-            id,
-            subject_id: row.get(1),
-            version: row.get(2),
-            params: json_col(row.get::<&str, _>(3))?,
-            summary: json_col(row.get::<&str, _>(4))?,
-            digest: row.get(5),
-            job_id: row.get(6),
-            created_at: row.get(7),
-            session_ids: self.model_sessions(id).await?,
-        })
+    /// Rows with their sessions: two queries, whatever the number of models.
+    async fn models_from(&self, records: Vec<ModelRecord>) -> Result<Vec<ModelRow>> {
+        let ids: Vec<i64> = records.iter().map(|r| r.id).collect();
+        let mut sessions = self.model_sessions(&ids).await?;
+        records
+            .into_iter()
+            .map(|r| {
+                let s = sessions.remove(&r.id).unwrap_or_default();
+                r.into_row(s)
+            })
+            .collect()
     }
 
     const MODEL_COLS: &'static str =
@@ -58,15 +99,18 @@ impl Store {
         job_id: Option<i64>,
     ) -> Result<ModelRow> {
         let mut tx = self.write_tx().await?;
-        let next: i64 = sqlx::query_scalar(
-            "SELECT COALESCE(MAX(version), 0) + 1 FROM models WHERE subject_id = ?",
+        if !Self::lock_subject(&mut tx, subject_id).await? {
+            return Err(not_found("subject", subject_id));
+        }
+        let next: i64 = on_tx!(&mut tx, c => sqlx::query_scalar(
+            "SELECT COALESCE(MAX(version), 0) + 1 FROM models WHERE subject_id = $1",
         )
         .bind(subject_id)
-        .fetch_one(&mut *tx)
-        .await?;
-        let id = sqlx::query(
+        .fetch_one(&mut *c)
+        .await)?;
+        let id: i64 = on_tx!(&mut tx, c => sqlx::query_scalar(
             "INSERT INTO models (subject_id, version, params, summary, digest, body, job_id, \
-             created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+             created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
         )
         .bind(subject_id)
         .bind(next)
@@ -76,59 +120,56 @@ impl Store {
         .bind(body)
         .bind(job_id)
         .bind(now_ms())
-        .execute(&mut *tx)
-        .await?
-        .last_insert_rowid();
+        .fetch_one(&mut *c)
+        .await)?;
         for (pos, s) in session_ids.iter().enumerate() {
-            sqlx::query(
-                "INSERT INTO model_sessions (model_id, session_id, position) VALUES (?, ?, ?)",
+            on_tx!(&mut tx, c => sqlx::query(
+                "INSERT INTO model_sessions (model_id, session_id, position) VALUES ($1, $2, $3)",
             )
             .bind(id)
             .bind(s)
             .bind(pos as i64)
-            .execute(&mut *tx)
-            .await?;
+            .execute(&mut *c)
+            .await.map(|r| r.rows_affected()))?;
         }
         tx.commit().await?;
         self.model(subject_id, next).await
     }
 
     pub async fn model(&self, subject_id: i64, version: i64) -> Result<ModelRow> {
-        let row = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {} FROM models WHERE subject_id = ? AND version = ?",
+        let row: ModelRecord = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT {} FROM models WHERE subject_id = $1 AND version = $2",
             Self::MODEL_COLS
         )))
         .bind(subject_id)
         .bind(version)
-        .fetch_optional(&self.pool)
-        .await?
+        .fetch_optional(p)
+        .await)?
         .ok_or_else(|| not_found("model version", version))?;
-        self.model_from(&row).await
+        let mut s = self.model_sessions(&[row.id]).await?;
+        let sessions = s.remove(&row.id).unwrap_or_default();
+        row.into_row(sessions)
     }
 
     pub async fn models(&self, subject_id: i64) -> Result<Vec<ModelRow>> {
         self.subject(subject_id).await?;
-        let rows = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {} FROM models WHERE subject_id = ? ORDER BY version",
+        let rows: Vec<ModelRecord> = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT {} FROM models WHERE subject_id = $1 ORDER BY version",
             Self::MODEL_COLS
         )))
         .bind(subject_id)
-        .fetch_all(&self.pool)
-        .await?;
-        let mut out = Vec::new();
-        for r in &rows {
-            out.push(self.model_from(r).await?);
-        }
-        Ok(out)
+        .fetch_all(p)
+        .await)?;
+        self.models_from(rows).await
     }
 
     /// The model JSON of a version.
     pub async fn model_body(&self, subject_id: i64, version: i64) -> Result<String> {
-        sqlx::query_scalar("SELECT body FROM models WHERE subject_id = ? AND version = ?")
+        on_pool!(self, p => sqlx::query_scalar("SELECT body FROM models WHERE subject_id = $1 AND version = $2")
             .bind(subject_id)
             .bind(version)
-            .fetch_optional(&self.pool)
-            .await?
+            .fetch_optional(p)
+            .await)?
             .ok_or_else(|| not_found("model version", version))
     }
 
@@ -140,12 +181,12 @@ impl Store {
     /// Chooses the version live tracking uses.
     pub async fn activate(&self, subject_id: i64, version: i64) -> Result<()> {
         self.model(subject_id, version).await?;
-        sqlx::query("UPDATE subjects SET active_version = ?, updated_at = ? WHERE id = ?")
+        on_pool!(self, p => sqlx::query("UPDATE subjects SET active_version = $1, updated_at = $2 WHERE id = $3")
             .bind(version)
             .bind(now_ms())
             .bind(subject_id)
-            .execute(&self.pool)
-            .await?;
+            .execute(p)
+            .await.map(|r| r.rows_affected()))?;
         Ok(())
     }
 }

@@ -3,8 +3,7 @@
 use super::*;
 
 /// A session's summary (the frames are downloaded separately).
-#[derive(Clone, Debug, PartialEq, Serialize, utoipa::ToSchema)]
-#[schema(as = SessionSummary)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct SessionRow {
     pub id: i64,
     pub subject_id: i64,
@@ -37,26 +36,46 @@ pub struct NewSession {
     pub body: String,
 }
 
+/// A `sessions` row as stored, without the body.
+#[derive(sqlx::FromRow)]
+struct SessionRecord {
+    id: i64,
+    subject_id: i64,
+    name: String,
+    source: String,
+    frames: i64,
+    duration_s: f64,
+    devices: String,
+    distance_m: Option<f64>,
+    has_ground_truth: bool,
+    has_acceleration: bool,
+    digest: String,
+    created_at: i64,
+}
+
+impl TryFrom<SessionRecord> for SessionRow {
+    type Error = StoreError;
+    fn try_from(r: SessionRecord) -> Result<SessionRow> {
+        Ok(SessionRow {
+            id: r.id,
+            subject_id: r.subject_id,
+            name: r.name,
+            source: r.source,
+            frames: r.frames,
+            duration_s: r.duration_s,
+            devices: serde_json::from_str(&r.devices)?,
+            distance_m: r.distance_m,
+            has_ground_truth: r.has_ground_truth,
+            has_acceleration: r.has_acceleration,
+            digest: r.digest,
+            created_at: r.created_at,
+        })
+    }
+}
+
 impl Store {
     const SESSION_COLS: &'static str = "id, subject_id, name, source, frames, duration_s, devices, \
          distance_m, has_ground_truth, has_acceleration, digest, created_at";
-
-    pub(super) fn session_from(row: &sqlx::sqlite::SqliteRow) -> Result<SessionRow> {
-        Ok(SessionRow {
-            id: row.get(0),
-            subject_id: row.get(1),
-            name: row.get(2),
-            source: row.get(3),
-            frames: row.get(4),
-            duration_s: row.get(5),
-            devices: serde_json::from_str(row.get::<&str, _>(6))?,
-            distance_m: row.get(7),
-            has_ground_truth: row.get::<i64, _>(8) != 0,
-            has_acceleration: row.get::<i64, _>(9) != 0,
-            digest: row.get(10),
-            created_at: row.get(11),
-        })
-    }
 
     /// Stores sessions for a subject, all or none.
     pub async fn insert_sessions(
@@ -66,19 +85,19 @@ impl Store {
         idem: Option<&IdemClaim>,
     ) -> Result<Vec<SessionRow>> {
         let mut tx = self.write_tx().await?;
-        let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM subjects WHERE id = ?")
+        let exists: Option<i64> = on_tx!(&mut tx, c => sqlx::query_scalar("SELECT id FROM subjects WHERE id = $1")
             .bind(subject_id)
-            .fetch_optional(&mut *tx)
-            .await?;
+            .fetch_optional(&mut *c)
+            .await)?;
         if exists.is_none() {
             return Err(not_found("subject", subject_id));
         }
         let mut ids = Vec::new();
         for s in sessions {
-            let id = sqlx::query(
+            let id: i64 = on_tx!(&mut tx, c => sqlx::query_scalar(
                 "INSERT INTO sessions (subject_id, name, source, frames, duration_s, devices, \
                  distance_m, has_ground_truth, has_acceleration, digest, body, created_at) \
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12) RETURNING id",
             )
             .bind(subject_id)
             .bind(&s.name)
@@ -87,14 +106,13 @@ impl Store {
             .bind(s.duration_s)
             .bind(serde_json::to_string(&s.devices)?)
             .bind(s.distance_m)
-            .bind(s.has_ground_truth as i64)
-            .bind(s.has_acceleration as i64)
+            .bind(s.has_ground_truth)
+            .bind(s.has_acceleration)
             .bind(sha256_hex(s.body.as_bytes()))
             .bind(&s.body)
             .bind(now_ms())
-            .execute(&mut *tx)
-            .await?
-            .last_insert_rowid();
+            .fetch_one(&mut *c)
+            .await)?;
             ids.push(id);
         }
         Self::claim(
@@ -107,47 +125,70 @@ impl Store {
         self.sessions_by_id(subject_id, &ids).await
     }
 
-    /// Sessions of a subject by id, in the given order.
+    /// Sessions of a subject by id, in the given order (one query per 500 ids); not found names
+    /// the first id that is not the subject's.
     pub async fn sessions_by_id(&self, subject_id: i64, ids: &[i64]) -> Result<Vec<SessionRow>> {
-        let mut out = Vec::with_capacity(ids.len());
-        for &id in ids {
-            out.push(self.session(subject_id, id).await?);
+        let mut found: HashMap<i64, SessionRow> = HashMap::with_capacity(ids.len());
+        for chunk in ids.chunks(500) {
+            let sql = format!(
+                "SELECT {} FROM sessions WHERE subject_id = $1 AND id IN ({})",
+                Self::SESSION_COLS,
+                placeholders(2, chunk.len())
+            );
+            let rows: Vec<SessionRecord> = on_pool!(self, p => {
+                let mut q = sqlx::query_as(AssertSqlSafe(sql)).bind(subject_id);
+                for id in chunk {
+                    q = q.bind(id);
+                }
+                q.fetch_all(p).await
+            })?;
+            for r in rows {
+                let row = SessionRow::try_from(r)?;
+                found.insert(row.id, row);
+            }
         }
-        Ok(out)
+        ids.iter()
+            .map(|id| {
+                found
+                    .get(id)
+                    .cloned()
+                    .ok_or_else(|| not_found("session", id))
+            })
+            .collect()
     }
 
     pub async fn session(&self, subject_id: i64, id: i64) -> Result<SessionRow> {
-        let row = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {} FROM sessions WHERE id = ? AND subject_id = ?",
+        let row: SessionRecord = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT {} FROM sessions WHERE id = $1 AND subject_id = $2",
             Self::SESSION_COLS
         )))
         .bind(id)
         .bind(subject_id)
-        .fetch_optional(&self.pool)
-        .await?
+        .fetch_optional(p)
+        .await)?
         .ok_or_else(|| not_found("session", id))?;
-        Self::session_from(&row)
+        row.try_into()
     }
 
     pub async fn sessions(&self, subject_id: i64) -> Result<Vec<SessionRow>> {
         self.subject(subject_id).await?;
-        let rows = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {} FROM sessions WHERE subject_id = ? ORDER BY id",
+        let rows: Vec<SessionRecord> = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT {} FROM sessions WHERE subject_id = $1 ORDER BY id",
             Self::SESSION_COLS
         )))
         .bind(subject_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(Self::session_from).collect()
+        .fetch_all(p)
+        .await)?;
+        rows.into_iter().map(SessionRow::try_from).collect()
     }
 
     /// The session JSON as stored.
     pub async fn session_body(&self, subject_id: i64, id: i64) -> Result<String> {
-        sqlx::query_scalar("SELECT body FROM sessions WHERE id = ? AND subject_id = ?")
+        on_pool!(self, p => sqlx::query_scalar("SELECT body FROM sessions WHERE id = $1 AND subject_id = $2")
             .bind(id)
             .bind(subject_id)
-            .fetch_optional(&self.pool)
-            .await?
+            .fetch_optional(p)
+            .await)?
             .ok_or_else(|| not_found("session", id))
     }
 
@@ -155,22 +196,22 @@ impl Store {
     pub async fn delete_session(&self, subject_id: i64, id: i64) -> Result<()> {
         let mut tx = self.write_tx().await?;
         self.session(subject_id, id).await?;
-        let versions: Vec<i64> = sqlx::query_scalar(
+        let versions: Vec<i64> = on_tx!(&mut tx, c => sqlx::query_scalar(
             "SELECT m.version FROM model_sessions ms JOIN models m ON m.id = ms.model_id \
-             WHERE ms.session_id = ? ORDER BY m.version",
+             WHERE ms.session_id = $1 ORDER BY m.version",
         )
         .bind(id)
-        .fetch_all(&mut *tx)
-        .await?;
+        .fetch_all(&mut *c)
+        .await)?;
         if !versions.is_empty() {
             return Err(StoreError::Conflict(format!(
                 "session {id} was used to train model version(s) {versions:?}; delete those first"
             )));
         }
-        sqlx::query("DELETE FROM sessions WHERE id = ?")
+        on_tx!(&mut tx, c => sqlx::query("DELETE FROM sessions WHERE id = $1")
             .bind(id)
-            .execute(&mut *tx)
-            .await?;
+            .execute(&mut *c)
+            .await.map(|r| r.rows_affected()))?;
         tx.commit().await?;
         Ok(())
     }

@@ -15,23 +15,37 @@ pub struct SubjectRow {
     pub updated_at: i64,
 }
 
-impl Store {
-    pub(super) fn subject_from(row: &sqlx::sqlite::SqliteRow) -> Result<SubjectRow> {
-        let seg: Option<String> = row.get(3);
+/// A `subjects` row as stored, with the version in use.
+#[derive(sqlx::FromRow)]
+struct SubjectRecord {
+    id: i64,
+    name: String,
+    metadata: String,
+    segment_lengths: Option<String>,
+    active_version: Option<i64>,
+    created_at: i64,
+    updated_at: i64,
+}
+
+impl TryFrom<SubjectRecord> for SubjectRow {
+    type Error = StoreError;
+    fn try_from(r: SubjectRecord) -> Result<SubjectRow> {
         Ok(SubjectRow {
-            id: row.get(0),
-            name: row.get(1),
-            metadata: json_col(row.get::<&str, _>(2))?,
-            segment_lengths: seg.as_deref().map(json_col).transpose()?,
-            active_version: row.get(4),
-            created_at: row.get(5),
-            updated_at: row.get(6),
+            id: r.id,
+            name: r.name,
+            metadata: json_col(&r.metadata)?,
+            segment_lengths: r.segment_lengths.as_deref().map(json_col).transpose()?,
+            active_version: r.active_version,
+            created_at: r.created_at,
+            updated_at: r.updated_at,
         })
     }
+}
 
+impl Store {
     const SUBJECT_COLS: &'static str = "id, name, metadata, segment_lengths, \
-         COALESCE(active_version, (SELECT MAX(version) FROM models m WHERE m.subject_id = subjects.id)), \
-         created_at, updated_at";
+         COALESCE(active_version, (SELECT MAX(version) FROM models m \
+         WHERE m.subject_id = subjects.id)) AS active_version, created_at, updated_at";
 
     pub async fn create_subject(
         &self,
@@ -42,43 +56,42 @@ impl Store {
     ) -> Result<SubjectRow> {
         let now = now_ms();
         let mut tx = self.write_tx().await?;
-        let id = sqlx::query(
+        let id: i64 = on_tx!(&mut tx, c => sqlx::query_scalar(
             "INSERT INTO subjects (name, metadata, segment_lengths, created_at, updated_at) \
-             VALUES (?, ?, ?, ?, ?)",
+             VALUES ($1, $2, $3, $4, $5) RETURNING id",
         )
         .bind(name)
         .bind(metadata.to_string())
         .bind(segment_lengths.map(|v| v.to_string()))
         .bind(now)
         .bind(now)
-        .execute(&mut *tx)
-        .await?
-        .last_insert_rowid();
+        .fetch_one(&mut *c)
+        .await)?;
         Self::claim(&mut tx, idem, serde_json::json!({ "subject_id": id })).await?;
         tx.commit().await?;
         self.subject(id).await
     }
 
     pub async fn subject(&self, id: i64) -> Result<SubjectRow> {
-        let row = sqlx::query(AssertSqlSafe(format!(
-            "SELECT {} FROM subjects WHERE id = ?",
+        let row: SubjectRecord = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
+            "SELECT {} FROM subjects WHERE id = $1",
             Self::SUBJECT_COLS
         )))
         .bind(id)
-        .fetch_optional(&self.pool)
-        .await?
+        .fetch_optional(p)
+        .await)?
         .ok_or_else(|| not_found("subject", id))?;
-        Self::subject_from(&row)
+        row.try_into()
     }
 
     pub async fn subjects(&self) -> Result<Vec<SubjectRow>> {
-        let rows = sqlx::query(AssertSqlSafe(format!(
+        let rows: Vec<SubjectRecord> = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
             "SELECT {} FROM subjects ORDER BY id",
             Self::SUBJECT_COLS
         )))
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(Self::subject_from).collect()
+        .fetch_all(p)
+        .await)?;
+        rows.into_iter().map(SubjectRow::try_from).collect()
     }
 
     /// Updates the given fields; `segment_lengths: Some(None)` clears them.
@@ -96,48 +109,48 @@ impl Store {
             Some(v) => v.map(|v| v.to_string()),
             None => cur.segment_lengths.as_ref().map(|v| v.to_string()),
         };
-        sqlx::query(
-            "UPDATE subjects SET name = ?, metadata = ?, segment_lengths = ?, updated_at = ? \
-             WHERE id = ?",
+        on_pool!(self, p => sqlx::query(
+            "UPDATE subjects SET name = $1, metadata = $2, segment_lengths = $3, updated_at = $4 \
+             WHERE id = $5",
         )
         .bind(name)
         .bind(metadata)
         .bind(seg)
         .bind(now_ms())
         .bind(id)
-        .execute(&self.pool)
-        .await?;
+        .execute(p)
+        .await.map(|r| r.rows_affected()))?;
         self.subject(id).await
     }
 
     /// Deletes a subject and everything of it. With models and without `force`: a conflict.
     pub async fn delete_subject(&self, id: i64, force: bool) -> Result<()> {
         let mut tx = self.write_tx().await?;
-        let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM subjects WHERE id = ?")
+        let exists: Option<i64> = on_tx!(&mut tx, c => sqlx::query_scalar("SELECT id FROM subjects WHERE id = $1")
             .bind(id)
-            .fetch_optional(&mut *tx)
-            .await?;
+            .fetch_optional(&mut *c)
+            .await)?;
         if exists.is_none() {
             return Err(not_found("subject", id));
         }
-        let models: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM models WHERE subject_id = ?")
+        let models: i64 = on_tx!(&mut tx, c => sqlx::query_scalar("SELECT COUNT(*) FROM models WHERE subject_id = $1")
             .bind(id)
-            .fetch_one(&mut *tx)
-            .await?;
+            .fetch_one(&mut *c)
+            .await)?;
         if models > 0 && !force {
             return Err(StoreError::Conflict(format!(
                 "subject {id} has {models} model(s); delete with ?force=true"
             )));
         }
         // Models first: their links restrict deleting the sessions they used.
-        sqlx::query("DELETE FROM models WHERE subject_id = ?")
+        on_tx!(&mut tx, c => sqlx::query("DELETE FROM models WHERE subject_id = $1")
             .bind(id)
-            .execute(&mut *tx)
-            .await?;
-        sqlx::query("DELETE FROM subjects WHERE id = ?")
+            .execute(&mut *c)
+            .await.map(|r| r.rows_affected()))?;
+        on_tx!(&mut tx, c => sqlx::query("DELETE FROM subjects WHERE id = $1")
             .bind(id)
-            .execute(&mut *tx)
-            .await?;
+            .execute(&mut *c)
+            .await.map(|r| r.rows_affected()))?;
         tx.commit().await?;
         Ok(())
     }

@@ -62,28 +62,28 @@ impl Store {
         idem: Option<&IdemClaim>,
     ) -> Result<i64> {
         let mut tx = self.write_tx().await?;
-        let id =
-            sqlx::query("INSERT INTO tokens (hash, role, label, created_at) VALUES (?, ?, ?, ?)")
+        let id: i64 = on_tx!(&mut tx, c => sqlx::query_scalar(
+                "INSERT INTO tokens (hash, role, label, created_at) VALUES ($1, $2, $3, $4) \
+                 RETURNING id")
                 .bind(hash)
                 .bind(role.as_str())
                 .bind(label)
                 .bind(now_ms())
-                .execute(&mut *tx)
-                .await?
-                .last_insert_rowid();
+                .fetch_one(&mut *c)
+                .await)?;
         for s in subjects {
-            let exists: Option<i64> = sqlx::query_scalar("SELECT id FROM subjects WHERE id = ?")
+            let exists: Option<i64> = on_tx!(&mut tx, c => sqlx::query_scalar("SELECT id FROM subjects WHERE id = $1")
                 .bind(s)
-                .fetch_optional(&mut *tx)
-                .await?;
+                .fetch_optional(&mut *c)
+                .await)?;
             if exists.is_none() {
                 return Err(not_found("subject", s));
             }
-            sqlx::query("INSERT INTO token_subjects (token_id, subject_id) VALUES (?, ?)")
+            on_tx!(&mut tx, c => sqlx::query("INSERT INTO token_subjects (token_id, subject_id) VALUES ($1, $2)")
                 .bind(id)
                 .bind(s)
-                .execute(&mut *tx)
-                .await?;
+                .execute(&mut *c)
+                .await.map(|r| r.rows_affected()))?;
         }
         Self::claim(&mut tx, idem, serde_json::json!({ "token_id": id })).await?;
         tx.commit().await?;
@@ -94,53 +94,52 @@ impl Store {
     /// that was never shown. Returns `None` (creating nothing) when other tokens exist.
     pub async fn first_admin_token(&self, hash: &str) -> Result<Option<i64>> {
         let mut tx = self.write_tx().await?;
-        sqlx::query("DELETE FROM tokens WHERE unshown = 1")
-            .execute(&mut *tx)
-            .await?;
-        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM tokens")
-            .fetch_one(&mut *tx)
-            .await?;
+        on_tx!(&mut tx, c => sqlx::query("DELETE FROM tokens WHERE unshown = TRUE")
+            .execute(&mut *c)
+            .await.map(|r| r.rows_affected()))?;
+        let n: i64 = on_tx!(&mut tx, c => sqlx::query_scalar("SELECT COUNT(*) FROM tokens")
+            .fetch_one(&mut *c)
+            .await)?;
         if n > 0 {
             tx.commit().await?;
             return Ok(None);
         }
-        let id = sqlx::query(
+        let id: i64 = on_tx!(&mut tx, c => sqlx::query_scalar(
             "INSERT INTO tokens (hash, role, label, created_at, unshown) \
-             VALUES (?, 'admin', 'first admin', ?, 1)",
+             VALUES ($1, 'admin', 'first admin', $2, TRUE) RETURNING id",
         )
         .bind(hash)
         .bind(now_ms())
-        .execute(&mut *tx)
-        .await?
-        .last_insert_rowid();
+        .fetch_one(&mut *c)
+        .await)?;
         tx.commit().await?;
         Ok(Some(id))
     }
 
     /// Records that a token's secret was shown.
     pub async fn token_shown(&self, id: i64) -> Result<()> {
-        sqlx::query("UPDATE tokens SET unshown = 0 WHERE id = ?")
+        on_pool!(self, p => sqlx::query("UPDATE tokens SET unshown = FALSE WHERE id = $1")
             .bind(id)
-            .execute(&self.pool)
-            .await?;
+            .execute(p)
+            .await.map(|r| r.rows_affected()))?;
         Ok(())
     }
 
     /// The token with this hash, if any.
     pub async fn token_by_hash(&self, hash: &str) -> Result<Option<TokenInfo>> {
-        let row = sqlx::query("SELECT id, role FROM tokens WHERE hash = ?")
+        let row: Option<(i64, String)> = on_pool!(self, p => sqlx::query_as("SELECT id, role FROM tokens WHERE hash = $1")
             .bind(hash)
-            .fetch_optional(&self.pool)
-            .await?;
-        let Some(row) = row else { return Ok(None) };
-        let id: i64 = row.get(0);
-        let role: String = row.get(1);
-        let subjects: Vec<i64> = sqlx::query_scalar(
-            "SELECT subject_id FROM token_subjects WHERE token_id = ? ORDER BY subject_id",
+            .fetch_optional(p)
+            .await)?;
+        let Some((id, role)) = row else {
+            return Ok(None);
+        };
+        let subjects: Vec<i64> = on_pool!(self, p => sqlx::query_scalar(
+            "SELECT subject_id FROM token_subjects WHERE token_id = $1 ORDER BY subject_id",
         )
         .bind(id)
-        .fetch_all(&self.pool)
-        .await?;
+        .fetch_all(p)
+        .await)?;
         Ok(Some(TokenInfo {
             id,
             role: role.parse().map_err(StoreError::Conflict)?,

@@ -1,9 +1,8 @@
 //! Stored track results (`migrations/0004_tracks.sql`): one row per finished track job, with the
 //! track's JSON and its summary. The job itself is an ordinary row of `jobs`.
 
-use super::{Result, Store, json_col, not_found, now_ms};
+use super::{Result, Store, StoreError, json_col, not_found, now_ms, on_pool};
 use serde::Serialize;
-use sqlx::Row;
 
 /// A stored track without its body.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -45,25 +44,44 @@ pub struct NewTrack {
 const TRACK_COLS: &str = "job_id, subject_id, session_id, session_name, model_version, \
      calibration_id, origin, frames, duration_s, path_length_m, gaps, created_at";
 
-fn track_from(row: &sqlx::sqlite::SqliteRow) -> Result<TrackRow> {
-    let origin: Option<String> = row.get(6);
-    Ok(TrackRow {
-        job_id: row.get(0),
-        subject_id: row.get(1),
-        session_id: row.get(2),
-        session_name: row.get(3),
-        model_version: row.get(4),
-        calibration_id: row.get(5),
-        origin: match origin {
-            Some(o) => Some(serde_json::from_value(json_col(&o)?)?),
-            None => None,
-        },
-        frames: row.get(7),
-        duration_s: row.get(8),
-        path_length_m: row.get(9),
-        gaps: row.get(10),
-        created_at: row.get(11),
-    })
+/// A `tracks` row as stored, without the body.
+#[derive(sqlx::FromRow)]
+struct TrackRecord {
+    job_id: i64,
+    subject_id: i64,
+    session_id: Option<i64>,
+    session_name: String,
+    model_version: i64,
+    calibration_id: Option<i64>,
+    origin: Option<String>,
+    frames: i64,
+    duration_s: f64,
+    path_length_m: f64,
+    gaps: i64,
+    created_at: i64,
+}
+
+impl TryFrom<TrackRecord> for TrackRow {
+    type Error = StoreError;
+    fn try_from(r: TrackRecord) -> Result<TrackRow> {
+        Ok(TrackRow {
+            job_id: r.job_id,
+            subject_id: r.subject_id,
+            session_id: r.session_id,
+            session_name: r.session_name,
+            model_version: r.model_version,
+            calibration_id: r.calibration_id,
+            origin: match r.origin {
+                Some(o) => Some(serde_json::from_value(json_col(&o)?)?),
+                None => None,
+            },
+            frames: r.frames,
+            duration_s: r.duration_s,
+            path_length_m: r.path_length_m,
+            gaps: r.gaps,
+            created_at: r.created_at,
+        })
+    }
 }
 
 impl Store {
@@ -71,10 +89,16 @@ impl Store {
     /// left running by a stopped process runs again at the next start).
     pub async fn insert_track(&self, t: &NewTrack) -> Result<TrackRow> {
         let origin = t.origin.map(|o| serde_json::json!(o).to_string());
-        sqlx::query(
-            "INSERT OR REPLACE INTO tracks (job_id, subject_id, session_id, session_name, \
+        on_pool!(self, p => sqlx::query(
+            "INSERT INTO tracks (job_id, subject_id, session_id, session_name, \
              model_version, calibration_id, origin, frames, duration_s, path_length_m, gaps, \
-             body, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+             body, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13) \
+             ON CONFLICT (job_id) DO UPDATE SET subject_id = excluded.subject_id, \
+             session_id = excluded.session_id, session_name = excluded.session_name, \
+             model_version = excluded.model_version, calibration_id = excluded.calibration_id, \
+             origin = excluded.origin, frames = excluded.frames, duration_s = excluded.duration_s, \
+             path_length_m = excluded.path_length_m, gaps = excluded.gaps, body = excluded.body, \
+             created_at = excluded.created_at",
         )
         .bind(t.job_id)
         .bind(t.subject_id)
@@ -89,41 +113,41 @@ impl Store {
         .bind(t.gaps)
         .bind(&t.body)
         .bind(now_ms())
-        .execute(&self.pool)
-        .await?;
+        .execute(p)
+        .await.map(|r| r.rows_affected()))?;
         self.track_result(t.job_id).await
     }
 
     /// The result of a track job.
     pub async fn track_result(&self, job_id: i64) -> Result<TrackRow> {
-        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "SELECT {TRACK_COLS} FROM tracks WHERE job_id = ?"
+        let row: TrackRecord = on_pool!(self, p => sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "SELECT {TRACK_COLS} FROM tracks WHERE job_id = $1"
         )))
         .bind(job_id)
-        .fetch_optional(&self.pool)
-        .await?
+        .fetch_optional(p)
+        .await)?
         .ok_or_else(|| not_found("track of job", job_id))?;
-        track_from(&row)
+        row.try_into()
     }
 
     /// The track's JSON.
     pub async fn track_result_body(&self, job_id: i64) -> Result<String> {
-        sqlx::query_scalar("SELECT body FROM tracks WHERE job_id = ?")
+        on_pool!(self, p => sqlx::query_scalar("SELECT body FROM tracks WHERE job_id = $1")
             .bind(job_id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| not_found("track of job", job_id))
+            .fetch_optional(p)
+            .await)?
+        .ok_or_else(|| not_found("track of job", job_id))
     }
 
     /// A subject's tracks, oldest first.
     pub async fn track_results(&self, subject_id: i64) -> Result<Vec<TrackRow>> {
         self.subject(subject_id).await?;
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "SELECT {TRACK_COLS} FROM tracks WHERE subject_id = ? ORDER BY job_id"
+        let rows: Vec<TrackRecord> = on_pool!(self, p => sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "SELECT {TRACK_COLS} FROM tracks WHERE subject_id = $1 ORDER BY job_id"
         )))
         .bind(subject_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(track_from).collect()
+        .fetch_all(p)
+        .await)?;
+        rows.into_iter().map(TrackRow::try_from).collect()
     }
 }

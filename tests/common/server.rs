@@ -1,5 +1,10 @@
 //! A real server for the service tests: `posetrack::http::Server` on 127.0.0.1 port 0 with a
-//! fresh SQLite file per test, an HTTP client, and WebSocket helpers (tokio-tungstenite).
+//! fresh database per test, an HTTP client, and WebSocket helpers (tokio-tungstenite).
+//!
+//! The backend: a SQLite file under the target directory, or, when `POSETRACK_TEST_PG` holds a
+//! PostgreSQL server URL (`postgres://postgres@127.0.0.1:5432`), a fresh database on that server
+//! per test (`scripts/test` runs the service suites once each way). A test that is about one
+//! backend only says so in its name and opens that backend itself.
 #![allow(dead_code)]
 
 use futures_util::{SinkExt, StreamExt};
@@ -29,19 +34,100 @@ pub fn fresh_dir(name: &str) -> PathBuf {
     dir
 }
 
+/// The PostgreSQL server the tests run on, if `POSETRACK_TEST_PG` names one.
+pub fn test_pg() -> Option<String> {
+    std::env::var("POSETRACK_TEST_PG")
+        .ok()
+        .map(|s| s.trim_end_matches('/').to_string())
+        .filter(|s| !s.is_empty())
+}
+
+/// A fresh, empty database for one test, as `--db` takes it: a new database on the
+/// `POSETRACK_TEST_PG` server (created here; `scripts/test` drops the `pt_t_` databases of
+/// earlier runs), else a new SQLite file.
+pub async fn fresh_db(name: &str) -> String {
+    let Some(base) = test_pg() else {
+        return fresh_dir(name).join("posetrack.db").display().to_string();
+    };
+    use sqlx::Connection;
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let clean: String = name
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '_'
+            }
+        })
+        .take(30)
+        .collect();
+    let db = format!("pt_t_{clean}_{}_{n}", std::process::id());
+    let mut c = sqlx::PgConnection::connect(&format!("{base}/postgres"))
+        .await
+        .unwrap_or_else(|e| panic!("POSETRACK_TEST_PG={base}: {e}"));
+    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {db}")))
+        .execute(&mut c)
+        .await
+        .unwrap();
+    c.close().await.unwrap();
+    format!("{base}/{db}")
+}
+
+/// Runs one SQL statement on the test's database behind the service's back (as a crash or an
+/// operator would leave it).
+pub async fn raw_exec(db: &str, sql: &str) {
+    use sqlx::Connection;
+    let sql = sqlx::AssertSqlSafe(sql.to_string());
+    if is_pg(db) {
+        let mut c = sqlx::PgConnection::connect(db).await.unwrap();
+        sqlx::query(sql).execute(&mut c).await.unwrap();
+        c.close().await.unwrap();
+    } else {
+        let mut c = sqlx::SqliteConnection::connect(&format!("sqlite://{db}"))
+            .await
+            .unwrap();
+        sqlx::query(sql).execute(&mut c).await.unwrap();
+        c.close().await.unwrap();
+    }
+}
+
+/// Whether nothing was created in `db`: no SQLite file, or no table in the PostgreSQL database.
+pub async fn db_is_empty(db: &str) -> bool {
+    use sqlx::Connection;
+    if !is_pg(db) {
+        return !std::path::Path::new(db).exists();
+    }
+    let mut c = sqlx::PgConnection::connect(db).await.unwrap();
+    let n: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM information_schema.tables WHERE table_schema = 'public'",
+    )
+    .fetch_one(&mut c)
+    .await
+    .unwrap();
+    c.close().await.unwrap();
+    n == 0
+}
+
+/// Whether `db` (as [`fresh_db`] gave it) is a PostgreSQL database.
+pub fn is_pg(db: &str) -> bool {
+    db.starts_with("postgres://") || db.starts_with("postgresql://")
+}
+
 pub struct TestServer {
     pub server: Option<Server>,
     pub base: String,
     pub ws_base: String,
     pub admin: String,
     pub http: reqwest::Client,
-    pub db: PathBuf,
+    /// The database as `--db` takes it.
+    pub db: String,
 }
 
 impl TestServer {
     /// Starts a server on a fresh database.
     pub async fn start(name: &str) -> TestServer {
-        let db = fresh_dir(name).join("posetrack.db");
+        let db = fresh_db(name).await;
         let mut s = TestServer::start_on(db).await;
         assert!(
             !s.admin.is_empty(),
@@ -53,12 +139,13 @@ impl TestServer {
 
     /// Starts a server on an existing (or new) database file; `admin` is empty unless the
     /// database was new.
-    pub async fn start_on(db: PathBuf) -> TestServer {
+    pub async fn start_on(db: impl Into<String>) -> TestServer {
         TestServer::start_with(db, posetrack::service::DEFAULT_SHED_AFTER_MS).await
     }
 
     /// [`TestServer::start_on`] with a shed limit (`--shed-after-ms`).
-    pub async fn start_with(db: PathBuf, shed_after_ms: u64) -> TestServer {
+    pub async fn start_with(db: impl Into<String>, shed_after_ms: u64) -> TestServer {
+        let db: String = db.into();
         let server = Server::start(ServerConfig {
             db: db.clone(),
             bind: "127.0.0.1:0".into(),
