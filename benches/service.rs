@@ -40,6 +40,7 @@ async fn run() {
         static_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),
         metrics_token: None,
         shed_after_ms: posetrack::service::DEFAULT_SHED_AFTER_MS,
+        retention_days: None,
     })
     .await
     .unwrap();

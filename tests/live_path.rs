@@ -476,3 +476,69 @@ async fn a_service_that_is_behind_sheds_late_samples_and_says_so() {
     );
     s.stop().await;
 }
+
+/// The history's upkeep on either backend: a stream written now is kept by an upkeep now and by
+/// one within the retention, and gone (with its blocks) after it; on PostgreSQL the blocks sit
+/// in today's partition (not the default one), the partitions of yesterday to two days ahead
+/// exist, and the retention drops whole days.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_history_upkeep_keeps_the_retention_and_partitions_by_day() {
+    use posetrack::storage::{DAY_MS, DAYS_AHEAD, now_ms, partition_name};
+    let db = fresh_db("upkeep").await;
+    let store = Store::open(&db).await.unwrap();
+    let sid = store
+        .create_subject("S", &json!({}), None, None)
+        .await
+        .unwrap()
+        .id;
+    store_stream(&store, sid, "kept", 500, 50, 0.0, 0.01).await;
+    let now = now_ms();
+    let today = now.div_euclid(DAY_MS);
+    let u = store.upkeep(now, None).await.unwrap();
+    assert!(u.created.is_empty(), "open made today's partitions: {u:?}");
+    assert_eq!(u.streams_deleted, 0);
+    if common::server::is_pg(&db) {
+        let parts = common::server::raw_strings(
+            &db,
+            "SELECT c.relname::TEXT FROM pg_inherits i JOIN pg_class c ON c.oid = i.inhrelid \
+             WHERE i.inhparent = 'estimate_blocks'::regclass ORDER BY 1",
+        )
+        .await;
+        for day in today - 1..=today + DAYS_AHEAD {
+            assert!(parts.contains(&partition_name(day)), "{parts:?}");
+        }
+        let in_default =
+            common::server::raw_strings(&db, "SELECT COUNT(*)::TEXT FROM estimate_blocks_default")
+                .await;
+        assert_eq!(in_default, ["0"], "no block reached the default partition");
+        let in_today = common::server::raw_strings(
+            &db,
+            &format!("SELECT COUNT(*)::TEXT FROM {}", partition_name(today)),
+        )
+        .await;
+        assert_eq!(in_today, ["10"], "500 estimates in blocks of 50, today");
+    }
+    // Within a 3-day retention two days later: kept.
+    let u = store
+        .upkeep(now + 2 * DAY_MS, Some(3 * DAY_MS))
+        .await
+        .unwrap();
+    assert_eq!(u.streams_deleted, 0, "{u:?}");
+    assert!(!u.dropped.contains(&partition_name(today)), "{u:?}");
+    let (total, _) = store.track(sid, None, None, None, 10).await.unwrap();
+    assert_eq!(total, 500);
+    // Ten days later: the stream and its history are gone.
+    let u = store
+        .upkeep(now + 10 * DAY_MS, Some(3 * DAY_MS))
+        .await
+        .unwrap();
+    assert_eq!(u.streams_deleted, 1, "{u:?}");
+    if common::server::is_pg(&db) {
+        assert!(u.dropped.contains(&partition_name(today)), "{u:?}");
+        assert!(u.created.contains(&partition_name(today + 10)), "{u:?}");
+    }
+    let (total, pts) = store.track(sid, None, None, None, 10).await.unwrap();
+    assert_eq!((total, pts.len()), (0, 0));
+    assert!(store.stream("kept").await.unwrap().is_none());
+    store.close().await;
+}

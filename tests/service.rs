@@ -1254,7 +1254,7 @@ async fn a_slow_operator_skips_ahead_and_is_told_how_many_it_missed() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_binary_prints_one_admin_token_and_stops_on_sigterm() {
     use tokio::io::AsyncBufReadExt;
-    let db = common::server::fresh_dir("sigterm").join("posetrack.db");
+    let db = common::server::fresh_db("sigterm").await;
     for first in [true, false] {
         let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_posetrack"))
             .arg("serve")
@@ -1282,7 +1282,7 @@ async fn the_binary_prints_one_admin_token_and_stops_on_sigterm() {
             }
         }
         let addr = addr.expect("the listening line");
-        assert!(db.exists());
+        assert!(!common::server::db_is_empty(&db).await);
         if first {
             let token = token.expect("an admin token on the first start");
             let r = reqwest::Client::new()

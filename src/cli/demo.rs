@@ -206,6 +206,7 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
         static_dir: a.static_dir.clone().unwrap_or_else(default_static_dir),
         metrics_token: None,
         shed_after_ms: crate::service::DEFAULT_SHED_AFTER_MS,
+        retention_days: None,
     };
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -25,6 +25,10 @@ pub struct ServeArgs {
     /// many milliseconds later than the stream's samples usually do: the service is behind.
     #[arg(long, env = "POSETRACK_SHED_AFTER_MS", default_value_t = crate::service::DEFAULT_SHED_AFTER_MS)]
     pub shed_after_ms: u64,
+    /// Delete stored positions older than this many days (PostgreSQL: whole daily partitions;
+    /// both backends: streams not written for that long). Default: keep everything.
+    #[arg(long, env = "POSETRACK_RETENTION_DAYS", value_parser = clap::value_parser!(u32).range(1..))]
+    pub retention_days: Option<u32>,
 }
 
 /// `posetrack token ...`.
@@ -75,6 +79,7 @@ pub fn serve(a: ServeArgs) -> Result<(), Box<dyn std::error::Error>> {
         static_dir: a.static_dir.unwrap_or_else(default_static_dir),
         metrics_token: a.metrics_token,
         shed_after_ms: a.shed_after_ms,
+        retention_days: a.retention_days,
     };
     runtime()?.block_on(crate::http::serve(cfg))?;
     Ok(())

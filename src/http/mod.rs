@@ -297,6 +297,8 @@ pub struct ServerConfig {
     /// Shed a gateway message whose samples are later than the stream's usual by more than
     /// this many milliseconds.
     pub shed_after_ms: u64,
+    /// Delete the history older than this many days (`None`: keep it all).
+    pub retention_days: Option<u32>,
 }
 
 impl ServerConfig {
@@ -308,6 +310,7 @@ impl ServerConfig {
             static_dir: default_static_dir(),
             metrics_token: None,
             shed_after_ms: crate::service::DEFAULT_SHED_AFTER_MS,
+            retention_days: None,
         }
     }
 }
@@ -410,6 +413,11 @@ impl Server {
             tracing::info!(job = j.id, "queued again after a restart");
         }
         let worker = tokio::spawn(jobs::run(state.clone(), rx, stop_rx.clone()));
+        tokio::spawn(crate::service::upkeep::run(
+            store.clone(),
+            cfg.retention_days,
+            stop_rx.clone(),
+        ));
         let app = router(state.clone(), cfg.static_dir.clone());
         let mut rx = stop_rx;
         let task = tokio::spawn(async move {

@@ -16,6 +16,7 @@ pub mod messages;
 pub mod metrics;
 pub mod recording;
 pub mod tracking;
+pub mod upkeep;
 
 use crate::core::model::TranslationModel;
 use crate::storage::{IdemClaim, Role, Store, sha256_hex};

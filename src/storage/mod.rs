@@ -68,6 +68,8 @@ mod evaluations;
 pub use evaluations::EvaluationRow;
 mod idempotency;
 pub use idempotency::{IdemClaim, IdemRecord};
+mod retention;
+pub use retention::{DAY_MS, DAYS_AHEAD, Upkeep, partition_day, partition_name};
 
 fn not_found(what: &'static str, id: impl ToString) -> StoreError {
     StoreError::NotFound {
@@ -259,9 +261,13 @@ impl Store {
             .connect_with(opts)
             .await?;
         sqlx::migrate!("./migrations/postgres").run(&pool).await?;
-        Ok(Store {
+        let store = Store {
             pool: Pool::Postgres(pool),
-        })
+        };
+        // Today's partitions before the first write (no retention here: the service's upkeep
+        // applies it).
+        store.upkeep(now_ms(), None).await?;
+        Ok(store)
     }
 
     /// `sqlite` or `postgres`.

@@ -92,6 +92,19 @@ pub async fn raw_exec(db: &str, sql: &str) {
     }
 }
 
+/// The first column of a query's rows, as text, on the test's PostgreSQL database.
+pub async fn raw_strings(db: &str, sql: &str) -> Vec<String> {
+    use sqlx::Connection;
+    assert!(is_pg(db), "raw_strings is for PostgreSQL");
+    let mut c = sqlx::PgConnection::connect(db).await.unwrap();
+    let v: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql.to_string()))
+        .fetch_all(&mut c)
+        .await
+        .unwrap();
+    c.close().await.unwrap();
+    v
+}
+
 /// Whether nothing was created in `db`: no SQLite file, or no table in the PostgreSQL database.
 pub async fn db_is_empty(db: &str) -> bool {
     use sqlx::Connection;
@@ -152,6 +165,7 @@ impl TestServer {
             static_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),
             metrics_token: Some(METRICS_TOKEN.into()),
             shed_after_ms,
+            retention_days: None,
         })
         .await
         .expect("server starts");
