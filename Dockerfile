@@ -9,7 +9,8 @@ ENV CARGO_PROFILE_RELEASE_DEBUG=0
 # Dependencies first, so that source edits do not rebuild them.
 COPY Cargo.toml Cargo.lock ./
 RUN mkdir -p src benches && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
-    && for b in engine service; do echo 'fn main() {}' > benches/$b.rs; done \
+    && for b in $(sed -n '/^\[\[bench\]\]/,/^name/s/^name = "\(.*\)"/\1/p' Cargo.toml); do \
+         echo 'fn main() {}' > benches/$b.rs; done \
     && cargo build --release --locked --bin posetrack \
     && rm -rf src benches
 COPY src src

@@ -41,6 +41,7 @@ async fn run() {
         metrics_token: None,
         shed_after_ms: posetrack::service::DEFAULT_SHED_AFTER_MS,
         retention_days: None,
+        nats: None,
     })
     .await
     .unwrap();

@@ -4,7 +4,8 @@
 
 mod common;
 
-use common::server::{METRICS_TOKEN, TestServer, Ws, close_code, recv, send, train, upload_bvh};
+use common::process::{sample_json, spawn_server, ws_to};
+use common::server::{METRICS_TOKEN, TestServer, close_code, recv, send, train, upload_bvh};
 use common::{data_dir, data_file};
 use futures_util::SinkExt;
 use posetrack::core::sensors::NoisePreset;
@@ -304,65 +305,6 @@ async fn operator_messages_and_subscriptions_are_capped() {
 
 // ----- 6. Acknowledged estimates survive a crash -----
 
-struct Child {
-    child: tokio::process::Child,
-    addr: String,
-    token: Option<String>,
-}
-
-async fn spawn_server(db: &str, log: Option<&str>) -> (Child, tokio::process::ChildStderr) {
-    use tokio::io::AsyncBufReadExt;
-    let mut cmd = tokio::process::Command::new(env!("CARGO_BIN_EXE_posetrack"));
-    cmd.arg("serve")
-        .arg("--db")
-        .arg(db)
-        .args(["--bind", "127.0.0.1:0"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .kill_on_drop(true);
-    if let Some(l) = log {
-        cmd.env("POSETRACK_LOG", l);
-    }
-    let mut child = cmd.spawn().unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let mut lines = tokio::io::BufReader::new(child.stdout.take().unwrap()).lines();
-    let (mut token, mut addr) = (None, None);
-    while let Some(l) = tokio::time::timeout(Duration::from_secs(60), lines.next_line())
-        .await
-        .unwrap()
-        .unwrap()
-    {
-        if l.starts_with("pt_") {
-            token = Some(l.clone());
-        }
-        if let Some(a) = l.strip_prefix("posetrack listening on http://") {
-            addr = Some(a.to_string());
-            break;
-        }
-    }
-    (
-        Child {
-            child,
-            addr: addr.expect("the listening line"),
-            token,
-        },
-        stderr,
-    )
-}
-
-async fn ws_to(addr: &str, path: &str, token: &str) -> Ws {
-    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-    let mut req = format!("ws://{addr}{path}").into_client_request().unwrap();
-    req.headers_mut()
-        .insert("Authorization", format!("Bearer {token}").parse().unwrap());
-    tokio_tungstenite::connect_async(req).await.unwrap().0
-}
-
-fn sample_json(f: &posetrack::core::session::Frame) -> Value {
-    json!({"type": "sample", "t": f.t,
-           "orientations": serde_json::to_value(&f.orientations).unwrap(), "heading": f.heading})
-}
-
 /// kill -9 mid-stream: every estimate the gateway was told is durable is stored, and after a
 /// restart the gateway replays from `next_seq` and gets exactly the estimates it had already
 /// received for those seqs (a seq never names two different estimates); in the end every seq is
@@ -370,7 +312,7 @@ fn sample_json(f: &posetrack::core::session::Frame) -> Value {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn acknowledged_estimates_survive_kill_9_and_a_seq_never_names_two_estimates() {
     let db = common::server::fresh_db("kill9").await;
-    let (mut srv, _err) = spawn_server(&db, None).await;
+    let (mut srv, _err) = spawn_server(&db, &[], None).await;
     let admin = srv.token.clone().unwrap();
     // Train through a TestServer-like client against the child.
     let base = format!("http://{}", srv.addr);
@@ -473,7 +415,7 @@ async fn acknowledged_estimates_survive_kill_9_and_a_seq_never_names_two_estimat
     srv.child.wait().await.unwrap();
     drop(gw);
 
-    let (mut srv2, _err2) = spawn_server(&db, None).await;
+    let (mut srv2, _err2) = spawn_server(&db, &[], None).await;
     assert!(srv2.token.is_none(), "no second admin token");
     let mut gw = ws_to(&srv2.addr, "/api/v1/ws/gateway", &admin).await;
     send(&mut gw, &json!({"type": "resume", "stream_id": stream_id})).await;
@@ -845,7 +787,7 @@ async fn pages_send_security_headers() {
 async fn tokens_in_urls_never_reach_the_log() {
     use tokio::io::AsyncReadExt;
     let db = common::server::fresh_db("redact").await;
-    let (mut srv, mut err) = spawn_server(&db, Some("trace")).await;
+    let (mut srv, mut err) = spawn_server(&db, &[], Some("trace")).await;
     let token = srv.token.clone().unwrap();
     let url = format!("ws://{}/api/v1/ws/live?token={token}", srv.addr);
     let (mut live, _) = tokio_tungstenite::connect_async(url).await.unwrap();

@@ -207,6 +207,7 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
         metrics_token: None,
         shed_after_ms: crate::service::DEFAULT_SHED_AFTER_MS,
         retention_days: None,
+        nats: None,
     };
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -29,6 +29,11 @@ pub struct ServeArgs {
     /// both backends: streams not written for that long). Default: keep everything.
     #[arg(long, env = "POSETRACK_RETENTION_DAYS", value_parser = clap::value_parser!(u32).range(1..))]
     pub retention_days: Option<u32>,
+    /// The NATS server shared by replicas of one deployment (`nats://127.0.0.1:4222`): live
+    /// positions fan out through it, so an operator on any replica sees every subject. Use with
+    /// a shared PostgreSQL `--db`.
+    #[arg(long, env = "POSETRACK_NATS")]
+    pub nats: Option<String>,
 }
 
 /// `posetrack token ...`.
@@ -80,6 +85,7 @@ pub fn serve(a: ServeArgs) -> Result<(), Box<dyn std::error::Error>> {
         metrics_token: a.metrics_token,
         shed_after_ms: a.shed_after_ms,
         retention_days: a.retention_days,
+        nats: a.nats,
     };
     runtime()?.block_on(crate::http::serve(cfg))?;
     Ok(())

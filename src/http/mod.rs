@@ -19,7 +19,7 @@ pub mod ws_live;
 use crate::service::live::{LiveHub, Position};
 use crate::service::metrics::Metrics;
 use crate::service::{AppState, jobs};
-use crate::storage::{JobStatus, Store, StoreError};
+use crate::storage::{Store, StoreError};
 use axum::Json;
 use axum::extract::{DefaultBodyLimit, State};
 use axum::serve::ListenerExt;
@@ -76,7 +76,7 @@ impl Modify for BearerAuth {
 /// Health.
 #[derive(serde::Serialize, utoipa::ToSchema)]
 pub struct Health {
-    /// `ok`.
+    /// `ok`, or `degraded` when the NATS connection is down.
     pub status: String,
     /// The database backend: `sqlite` or `postgres`.
     pub database: String,
@@ -84,17 +84,28 @@ pub struct Health {
     pub journal_mode: String,
     /// Whether the database enforces foreign keys (true).
     pub foreign_keys: bool,
+    /// This process's id among the replicas (the owner of the job leases it takes).
+    pub replica: String,
+    /// The NATS connection to the other replicas: `connected`, `pending` or `disconnected`;
+    /// absent for a service without `--nats`. Not connected makes `status` `degraded`: this
+    /// replica serves its own gateways, but its operators miss the other replicas' subjects.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub nats: Option<String>,
 }
 
 #[utoipa::path(get, path = "/healthz", tag = "health",
     responses((status = 200, body = Health), (status = 500, body = error::ErrorBody)))]
 async fn healthz(State(state): State<Arc<AppState>>) -> error::ApiResult<Json<Health>> {
     let h = state.store.health().await?;
+    let nats = state.bus.as_ref().map(|b| b.state().to_string());
+    let ok = nats.as_deref().is_none_or(|n| n == "connected");
     Ok(Json(Health {
-        status: "ok".into(),
+        status: if ok { "ok" } else { "degraded" }.into(),
         database: h.backend.into(),
         journal_mode: h.journal_mode,
         foreign_keys: h.foreign_keys,
+        replica: state.replica_id.clone(),
+        nats,
     }))
 }
 
@@ -299,6 +310,8 @@ pub struct ServerConfig {
     pub shed_after_ms: u64,
     /// Delete the history older than this many days (`None`: keep it all).
     pub retention_days: Option<u32>,
+    /// The NATS server the replicas share (`nats://host:4222`), if this is one of several.
+    pub nats: Option<String>,
 }
 
 impl ServerConfig {
@@ -311,6 +324,7 @@ impl ServerConfig {
             metrics_token: None,
             shed_after_ms: crate::service::DEFAULT_SHED_AFTER_MS,
             retention_days: None,
+            nats: None,
         }
     }
 }
@@ -352,6 +366,8 @@ pub enum StartError {
     },
     #[error("installing the Ctrl-C/SIGTERM handlers: {0}")]
     Signals(std::io::Error),
+    #[error("{0}")]
+    Bus(#[from] crate::service::bus::BusError),
 }
 
 impl Server {
@@ -401,16 +417,32 @@ impl Server {
         let (hub, writer) = LiveHub::start(writer_store, latest, metrics.clone());
         let (jobs_q, rx) = jobs::Jobs::new(metrics.jobs_queued.clone());
         let (stop, stop_rx) = tokio::sync::watch::channel(false);
-        let mut app_state = AppState::new(store.clone(), hub, jobs_q, stop_rx.clone(), metrics);
+        let mut app_state =
+            AppState::new(store.clone(), hub.clone(), jobs_q, stop_rx.clone(), metrics);
         app_state.metrics_token = cfg.metrics_token.as_deref().map(crate::service::token_hash);
         app_state.shed_after_s = cfg.shed_after_ms as f64 / 1000.0;
+        if let Some(url) = &cfg.nats {
+            let outbox = hub
+                .outbox(crate::service::bus::OUTBOX)
+                .expect("a new hub has no outbox");
+            let bus = crate::service::bus::Bus::start(
+                url,
+                app_state.replica_id.clone(),
+                hub.clone(),
+                outbox,
+            )
+            .await?;
+            app_state.bus = Some(bus);
+        }
         let state = Arc::new(app_state);
-        for j in store.unfinished_jobs().await? {
-            store
-                .update_job(j.id, JobStatus::Queued, 0.0, None, None, None)
-                .await?;
-            state.jobs.enqueue(j.id);
-            tracing::info!(job = j.id, "queued again after a restart");
+        // A SQLite database has one process: the jobs it left unfinished are its own, queued
+        // again now. Replicas on PostgreSQL leave each other's alone; a dead one's job is claimed
+        // again when its lease runs out.
+        if store.backend() == "sqlite" {
+            let n = store.requeue_unfinished().await?;
+            if n > 0 {
+                tracing::info!(jobs = n, "queued again after a restart");
+            }
         }
         let worker = tokio::spawn(jobs::run(state.clone(), rx, stop_rx.clone()));
         tokio::spawn(crate::service::upkeep::run(

@@ -1,7 +1,11 @@
-//! Training and track jobs: a queue worked by one task, each job run off the async runtime
-//! (`spawn_blocking`), its progress kept in memory and its state in the database. Jobs left queued
-//! or running by a previous process are queued again at start-up. A track job (its request says
-//! `"kind": "track"`, see [`super::tracking`]) tracks a stored session; every other job trains.
+//! Training and track jobs: the queue is the `jobs` table, worked by one task per process, each
+//! job run off the async runtime (`spawn_blocking`), its progress kept in memory and its state in
+//! the database. A process claims a job with a lease ([`LEASE_MS`], renewed every
+//! [`RENEW_EVERY`] while it runs, [`crate::storage::Store::claim_job`]), so among replicas
+//! sharing one PostgreSQL a job runs on exactly one, and a job whose replica died is claimed again
+//! once its lease runs out. A single process on SQLite queues its unfinished jobs again at
+//! start-up (they can only be its own). A track job (its request says `"kind": "track"`, see
+//! [`super::tracking`]) tracks a stored session; every other job trains.
 
 use super::error::{ServiceError, ServiceResult};
 use super::idempotency::IdemRequest;
@@ -19,7 +23,17 @@ pub struct TrainJobRequest {
     pub params: TrainParams,
 }
 
-/// The queue.
+/// How long a claimed job is its replica's without a renewal. A dead replica's job waits this
+/// long (plus up to [`POLL_EVERY`]) before another takes it; a live one renews three times
+/// within it, so a renewal delayed by a busy database does not lose the job.
+pub const LEASE_MS: i64 = 15_000;
+/// How often a running job's lease is renewed.
+pub const RENEW_EVERY: std::time::Duration = std::time::Duration::from_secs(5);
+/// How often an idle worker looks for jobs submitted to other replicas, or left by a dead one
+/// (a job submitted here wakes it at once).
+pub const POLL_EVERY: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// The queue's local side: wakes this process's worker, and holds its running job's progress.
 pub struct Jobs {
     tx: mpsc::UnboundedSender<i64>,
     /// The metrics' queue length gauge.
@@ -43,10 +57,9 @@ impl Jobs {
         )
     }
 
-    /// Queues a job id.
+    /// Wakes the worker for a job just stored as queued (any replica's worker may claim it).
     pub fn enqueue(&self, id: i64) {
         let _ = self.tx.send(id);
-        self.queued.inc();
     }
 
     /// In-memory progress of a running job.
@@ -273,19 +286,41 @@ pub async fn run(
     mut shutdown: tokio::sync::watch::Receiver<bool>,
 ) {
     loop {
-        let id = tokio::select! {
+        // Every job claimable now, one after another.
+        loop {
+            if *shutdown.borrow() {
+                tracing::debug!("job worker stopped");
+                return;
+            }
+            let claim = state
+                .store
+                .claim_job(&state.replica_id, crate::storage::now_ms(), LEASE_MS)
+                .await;
+            match claim {
+                Ok(Some(job)) => run_one(&state, job).await,
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = %e, "claiming a job failed; trying again later");
+                    break;
+                }
+            }
+        }
+        if let Ok(n) = state.store.queued_jobs().await {
+            state.jobs.queued.set(n);
+        }
+        tokio::select! {
             biased;
             _ = stopped(&mut shutdown) => break,
-            id = rx.recv() => match id { Some(id) => id, None => break },
-        };
-        run_one(&state, id).await;
-        state.metrics.jobs_queued.dec();
+            id = rx.recv() => if id.is_none() { break },
+            _ = tokio::time::sleep(POLL_EVERY) => {}
+        }
     }
     tracing::debug!("job worker stopped");
 }
 
-/// Records a job's state, retrying a failing database for a while: a job must not stay
-/// "running" because one write failed (and if every retry fails, the next start queues it again).
+/// Records a job's state (while this process holds its lease), retrying a failing database for a
+/// while: a job must not stay "running" because one write failed (and if every retry fails, its
+/// lease runs out and it runs again).
 async fn record(
     state: &AppState,
     id: i64,
@@ -299,10 +334,25 @@ async fn record(
     for attempt in 1..=6 {
         match state
             .store
-            .update_job(id, status, progress, Some(stage), error, version)
+            .record_job(
+                id,
+                &state.replica_id,
+                status,
+                progress,
+                Some(stage),
+                error,
+                version,
+            )
             .await
         {
-            Ok(()) => return,
+            Ok(true) => return,
+            Ok(false) => {
+                tracing::warn!(
+                    job = id,
+                    "the job's lease was lost; another replica runs it"
+                );
+                return;
+            }
             Err(e) => {
                 tracing::error!(job = id, attempt, error = %e, "recording the job's state failed");
                 tokio::time::sleep(wait).await;
@@ -312,17 +362,34 @@ async fn record(
     }
 }
 
-async fn run_one(state: &Arc<AppState>, id: i64) {
-    let job = match state.store.job(id).await {
-        Ok(j) => j,
-        Err(e) => {
-            tracing::error!(job = id, error = %e, "job vanished");
-            return;
+/// Renews a running job's lease every [`RENEW_EVERY`] until dropped.
+fn keep_lease(state: &Arc<AppState>, id: i64) -> tokio::task::JoinHandle<()> {
+    let st = state.clone();
+    tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(RENEW_EVERY).await;
+            let until = crate::storage::now_ms() + LEASE_MS;
+            match st.store.renew_job_lease(id, &st.replica_id, until).await {
+                Ok(true) => {}
+                Ok(false) => {
+                    tracing::warn!(job = id, "the job's lease was lost");
+                    return;
+                }
+                Err(e) => tracing::warn!(job = id, error = %e, "renewing the job's lease failed"),
+            }
         }
-    };
-    if job.status.is_final() {
-        return;
-    }
+    })
+}
+
+async fn run_one(state: &Arc<AppState>, job: JobRow) {
+    let id = job.id;
+    let lease = keep_lease(state, id);
+    run_claimed(state, job).await;
+    lease.abort();
+}
+
+async fn run_claimed(state: &Arc<AppState>, job: JobRow) {
+    let id = job.id;
     let track = super::tracking::is_track_request(&job.request);
     let what = if track { "tracking" } else { "training" };
     tracing::info!(job = id, subject = job.subject_id, "{what} started");

@@ -37,7 +37,7 @@ const DRAIN_EVERY: Duration = Duration::from_millis(10);
 pub const FLUSH_WAIT: Duration = Duration::from_secs(10);
 
 /// A subject's position as the service reports it.
-#[derive(Clone, Debug, PartialEq, Serialize, ToSchema)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize, ToSchema)]
 pub struct Position {
     pub subject_id: i64,
     // Shared with the stream (a reference count per estimate, not a copy of the id).
@@ -208,9 +208,20 @@ impl WriterPermit<'_> {
     }
 }
 
+/// What a replica sends the others ([`super::bus`]).
+#[derive(Clone, Debug)]
+pub enum Outbound {
+    Position(Arc<Position>),
+    Control(super::bus::Control),
+}
+
 /// The live hub.
 pub struct LiveHub {
     live: broadcast::Sender<Arc<Position>>,
+    /// To the other replicas, when there are any (`--nats`).
+    outbox: std::sync::OnceLock<mpsc::Sender<Outbound>>,
+    /// Positions the outbox could not take (NATS behind).
+    outbox_dropped: std::sync::atomic::AtomicU64,
     latest: RwLock<HashMap<i64, Position>>,
     streams: Mutex<HashMap<String, Arc<Mutex<StreamCore>>>>,
     writer: mpsc::Sender<WriterMsg>,
@@ -281,6 +292,8 @@ impl LiveHub {
         });
         let hub = LiveHub {
             live,
+            outbox: std::sync::OnceLock::new(),
+            outbox_dropped: Default::default(),
             latest: RwLock::new(latest.into_iter().map(|p| (p.subject_id, p)).collect()),
             streams: Mutex::new(HashMap::new()),
             writer,
@@ -379,11 +392,46 @@ impl LiveHub {
             .write()
             .expect("latest lock")
             .insert(last.subject_id, last.clone());
-        // Without an operator listening there is nothing to send (nor to allocate).
-        if self.live.receiver_count() > 0 {
-            for p in positions {
-                let _ = self.live.send(Arc::new(p));
+        let outbox = self.outbox.get();
+        // Without an operator listening nor other replicas there is nothing to send (nor to
+        // allocate).
+        if self.live.receiver_count() == 0 && outbox.is_none() {
+            return;
+        }
+        for p in positions {
+            let p = Arc::new(p);
+            if let Some(o) = outbox
+                && o.try_send(Outbound::Position(p.clone())).is_err()
+            {
+                self.outbox_dropped.fetch_add(1, Ordering::Relaxed);
             }
+            if self.live.receiver_count() > 0 {
+                let _ = self.live.send(p);
+            }
+        }
+    }
+
+    /// Sends what this hub publishes to the other replicas too: the receiver gets every
+    /// position (and control event) from now on. Once per hub; later calls get `None`.
+    pub fn outbox(&self, capacity: usize) -> Option<mpsc::Receiver<Outbound>> {
+        let (tx, rx) = mpsc::channel(capacity);
+        self.outbox.set(tx).ok().map(|_| rx)
+    }
+
+    /// Positions the outbox could not take since start.
+    pub fn outbox_dropped(&self) -> u64 {
+        self.outbox_dropped.load(Ordering::Relaxed)
+    }
+
+    /// A position another replica published: into the latest view and to this replica's
+    /// operators (never back to the others).
+    pub fn publish_remote(&self, p: Position) {
+        self.latest
+            .write()
+            .expect("latest lock")
+            .insert(p.subject_id, p.clone());
+        if self.live.receiver_count() > 0 {
+            let _ = self.live.send(Arc::new(p));
         }
     }
 
@@ -424,8 +472,18 @@ impl LiveHub {
         self.writer.max_capacity() - self.writer.capacity()
     }
 
-    /// Forgets a deleted subject.
+    /// Forgets a deleted subject, here and on the other replicas.
     pub fn forget_subject(&self, subject_id: i64) {
+        self.forget_subject_here(subject_id);
+        if let Some(o) = self.outbox.get() {
+            let _ = o.try_send(Outbound::Control(super::bus::Control::SubjectDeleted {
+                subject_id,
+            }));
+        }
+    }
+
+    /// Forgets a deleted subject on this replica only.
+    pub fn forget_subject_here(&self, subject_id: i64) {
         self.latest
             .write()
             .expect("latest lock")

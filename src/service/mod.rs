@@ -3,6 +3,7 @@
 
 pub mod align;
 pub mod analysis;
+pub mod bus;
 pub mod calibrations;
 pub mod error;
 pub mod gateway;
@@ -42,6 +43,12 @@ pub struct AppState {
     /// A gateway message whose oldest sample is later than the stream's usual by more than
     /// this (seconds) is shed (`--shed-after-ms`).
     pub shed_after_s: f64,
+    /// This process's name among the replicas sharing the database: the owner of the job
+    /// leases it takes (random per start, so a restarted process never mistakes a dead one's
+    /// lease for its own).
+    pub replica_id: String,
+    /// The connection to the other replicas (`--nats`), if any.
+    pub bus: Option<Arc<bus::Bus>>,
 }
 
 /// Default of `--shed-after-ms`: half a second. An estimate older than that is of little use to
@@ -67,6 +74,8 @@ impl AppState {
             uploads: Arc::new(tokio::sync::Semaphore::new(ingest::HEAVY_UPLOADS)),
             metrics_token: None,
             shed_after_s: DEFAULT_SHED_AFTER_MS as f64 / 1000.0,
+            replica_id: new_replica_id(),
+            bus: None,
         }
     }
 
@@ -123,6 +132,22 @@ pub async fn activate(state: &AppState, subject_id: i64, version: i64) -> Servic
 }
 
 /// A new random token: `pt_` and 64 hex digits (256 bits from the OS).
+/// A replica's id: the host name, the process id and 32 random bits (`host-pid-1a2b3c4d`).
+pub fn new_replica_id() -> String {
+    let mut b = [0u8; 4];
+    getrandom::fill(&mut b).expect("the OS random source");
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .ok()
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "host".into());
+    format!(
+        "{host}-{}-{:08x}",
+        std::process::id(),
+        u32::from_be_bytes(b)
+    )
+}
+
 pub fn new_token() -> String {
     let mut b = [0u8; 32];
     getrandom::fill(&mut b).expect("the OS random source");

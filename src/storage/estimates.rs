@@ -383,16 +383,70 @@ impl Store {
 
     /// Writes estimate blocks and the streams' checkpoints in one transaction: a checkpoint is
     /// durable exactly when the estimates up to its seq are.
+    ///
+    /// Each seq is stored once, whoever writes: the streams' rows are read (on PostgreSQL locked,
+    /// `FOR UPDATE`) first, estimates at or below a stream's `durable_seq` are left out (another
+    /// writer stored them first: a replica that took the stream over, while a stale one still
+    /// flushed), and `durable_seq` only moves forward. A lone writer never has any to leave out.
+    /// Returns the estimates left out.
     pub async fn insert_estimates(
         &self,
         blocks: &[BlockWrite],
         checkpoints: &[CheckpointRow],
-    ) -> Result<()> {
+    ) -> Result<usize> {
         if blocks.is_empty() && checkpoints.is_empty() {
-            return Ok(());
+            return Ok(0);
         }
         let mut tx = self.write_tx().await?;
-        insert_blocks(&mut tx, blocks).await?;
+        let mut nums: Vec<i64> = blocks
+            .iter()
+            .map(|b| b.stream)
+            .chain(checkpoints.iter().map(|c| c.stream))
+            .collect();
+        nums.sort_unstable();
+        nums.dedup();
+        let lock = match self.pool {
+            super::Pool::Sqlite(_) => "",
+            super::Pool::Postgres(_) => " FOR UPDATE",
+        };
+        let mut durable: HashMap<i64, i64> = HashMap::with_capacity(nums.len());
+        for chunk in nums.chunks(500) {
+            let sql = format!(
+                "SELECT num, durable_seq FROM streams WHERE num IN ({}) ORDER BY num{lock}",
+                placeholders(1, chunk.len())
+            );
+            let rows: Vec<(i64, i64)> = on_tx!(&mut tx, c => {
+                let mut q = sqlx::query_as(AssertSqlSafe(sql));
+                for n in chunk {
+                    q = q.bind(n);
+                }
+                q.fetch_all(&mut *c).await
+            })?;
+            durable.extend(rows);
+        }
+        let mut left_out = 0usize;
+        let mut fresh: Vec<BlockWrite> = Vec::with_capacity(blocks.len());
+        for b in blocks {
+            let d = durable.get(&b.stream).copied().unwrap_or(-1);
+            let skip = (d + 1 - b.first_seq).clamp(0, b.estimates.len() as i64) as usize;
+            left_out += skip;
+            if skip == 0 {
+                fresh.push(b.clone());
+            } else if skip < b.estimates.len() {
+                fresh.push(BlockWrite {
+                    first_seq: b.first_seq + skip as i64,
+                    estimates: b.estimates[skip..].to_vec(),
+                    ..b.clone()
+                });
+            }
+        }
+        if left_out > 0 {
+            tracing::warn!(
+                estimates = left_out,
+                "estimates already stored by another writer were left out"
+            );
+        }
+        insert_blocks(&mut tx, &fresh).await?;
         // One UPDATE ... FROM (VALUES ...) per 100 streams (3 parameters each, after the time).
         let now = now_ms();
         for chunk in checkpoints.chunks(100) {
@@ -407,7 +461,9 @@ impl Store {
                 }
                 sql.push_str(&format!("(${}, ${}, ${})", k, k + 1, k + 2));
             }
-            sql.push_str(") AS v WHERE streams.num = v.column1");
+            sql.push_str(
+                ") AS v WHERE streams.num = v.column1 AND streams.durable_seq < v.column2",
+            );
             on_tx!(&mut tx, c => {
                 let mut q = sqlx::query(AssertSqlSafe(sql)).bind(now);
                 for cp in chunk {
@@ -417,7 +473,7 @@ impl Store {
             })?;
         }
         tx.commit().await?;
-        Ok(())
+        Ok(left_out)
     }
 
     /// The last stored estimate of a stream.

@@ -138,6 +138,101 @@ impl Store {
         rows.into_iter().map(JobRow::try_from).collect()
     }
 
+    /// Claims the oldest job that is queued, or running under a lease that ran out (its process
+    /// died), for `owner` until `now + lease_ms`, and marks it running. On PostgreSQL the
+    /// candidate row is locked with `FOR UPDATE SKIP LOCKED`, so replicas claiming at once take
+    /// different jobs and each job goes to exactly one; SQLite's write lock does the same.
+    pub async fn claim_job(&self, owner: &str, now: i64, lease_ms: i64) -> Result<Option<JobRow>> {
+        let lock = match self.pool {
+            super::Pool::Sqlite(_) => "",
+            super::Pool::Postgres(_) => " FOR UPDATE SKIP LOCKED",
+        };
+        let sql = format!(
+            "UPDATE jobs SET status = 'running', lease_owner = $1, lease_until = $2, \
+             updated_at = $3 WHERE id = (SELECT id FROM jobs WHERE status = 'queued' \
+             OR (status = 'running' AND (lease_until IS NULL OR lease_until < $3)) \
+             ORDER BY id LIMIT 1{lock}) RETURNING {}",
+            Self::JOB_COLS
+        );
+        let row: Option<JobRecord> = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(sql))
+            .bind(owner)
+            .bind(now + lease_ms)
+            .bind(now)
+            .fetch_optional(p)
+            .await)?;
+        row.map(JobRow::try_from).transpose()
+    }
+
+    /// Extends `owner`'s lease of a running job to `until`; `false` when the lease is no longer
+    /// its own (it ran out and another process claimed the job) or the job is not running.
+    pub async fn renew_job_lease(&self, id: i64, owner: &str, until: i64) -> Result<bool> {
+        let n = on_pool!(self, p => sqlx::query(
+            "UPDATE jobs SET lease_until = $1 WHERE id = $2 AND lease_owner = $3 \
+             AND status = 'running'",
+        )
+        .bind(until)
+        .bind(id)
+        .bind(owner)
+        .execute(p)
+        .await
+        .map(|r| r.rows_affected()))?;
+        Ok(n == 1)
+    }
+
+    /// Puts every unfinished job back in the queue, without a lease (for a single process
+    /// starting again on SQLite, whose jobs left running are its own).
+    pub async fn requeue_unfinished(&self) -> Result<u64> {
+        Ok(on_pool!(self, p => sqlx::query(
+            "UPDATE jobs SET status = 'queued', progress = 0, stage = NULL, lease_owner = NULL, \
+             lease_until = NULL, updated_at = $1 WHERE status IN ('queued', 'running')",
+        )
+        .bind(now_ms())
+        .execute(p)
+        .await
+        .map(|r| r.rows_affected()))?)
+    }
+
+    /// Jobs waiting in the queue (all processes').
+    pub async fn queued_jobs(&self) -> Result<i64> {
+        Ok(on_pool!(self, p => sqlx::query_scalar(
+            "SELECT COUNT(*) FROM jobs WHERE status = 'queued'",
+        )
+        .fetch_one(p)
+        .await)?)
+    }
+
+    /// Records a job's state, only while that process holds the job's lease (a
+    /// process that lost it must not overwrite the new holder's record). Returns whether a row
+    /// was written.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn record_job(
+        &self,
+        id: i64,
+        owner: &str,
+        status: JobStatus,
+        progress: f64,
+        stage: Option<&str>,
+        error: Option<&str>,
+        model_version: Option<i64>,
+    ) -> Result<bool> {
+        let n = on_pool!(self, p => sqlx::query(
+            "UPDATE jobs SET status = $1, progress = $2, stage = $3, error = $4, \
+             model_version = $5, updated_at = $6 WHERE id = $7 AND lease_owner = $8",
+        )
+        .bind(status.as_str())
+        .bind(progress)
+        .bind(stage)
+        .bind(error)
+        .bind(model_version)
+        .bind(now_ms())
+        .bind(id)
+        .bind(owner)
+        .execute(p)
+        .await
+        .map(|r| r.rows_affected()))?;
+        Ok(n == 1)
+    }
+
     /// Records a job's state.
     pub async fn update_job(
         &self,

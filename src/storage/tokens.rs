@@ -51,6 +51,12 @@ pub struct TokenInfo {
     pub subjects: Vec<i64>,
 }
 
+/// How long an unshown first admin token is taken to be another replica's, starting at the same
+/// time (on PostgreSQL).
+pub const UNSHOWN_GRACE_MS: i64 = 60_000;
+/// The advisory lock replicas take turns under to create the first admin token.
+const FIRST_ADMIN_LOCK: i64 = 0x7074_6164; // "ptad"
+
 impl Store {
     /// Stores a token's hash with its role and subjects; returns its id. Subjects must exist.
     pub async fn insert_token(
@@ -92,11 +98,28 @@ impl Store {
 
     /// Creates the first admin token, marked unshown, replacing an earlier first admin token
     /// that was never shown. Returns `None` (creating nothing) when other tokens exist.
+    ///
+    /// On PostgreSQL, replicas starting together take turns (an advisory lock), and an unshown
+    /// token younger than [`UNSHOWN_GRACE_MS`] is another replica's, printing it now: it is
+    /// kept, and this start creates none. SQLite has one process, whose earlier start it is.
     pub async fn first_admin_token(&self, hash: &str) -> Result<Option<i64>> {
         let mut tx = self.write_tx().await?;
-        on_tx!(&mut tx, c => sqlx::query("DELETE FROM tokens WHERE unshown = TRUE")
-            .execute(&mut *c)
-            .await.map(|r| r.rows_affected()))?;
+        let before = match &mut tx {
+            Tx::Sqlite(_) => i64::MAX,
+            Tx::Postgres(t) => {
+                sqlx::query("SELECT pg_advisory_xact_lock($1)")
+                    .bind(FIRST_ADMIN_LOCK)
+                    .execute(&mut **t)
+                    .await?;
+                now_ms() - UNSHOWN_GRACE_MS
+            }
+        };
+        on_tx!(&mut tx, c => sqlx::query(
+            "DELETE FROM tokens WHERE unshown = TRUE AND created_at < $1",
+        )
+        .bind(before)
+        .execute(&mut *c)
+        .await.map(|r| r.rows_affected()))?;
         let n: i64 = on_tx!(&mut tx, c => sqlx::query_scalar("SELECT COUNT(*) FROM tokens")
             .fetch_one(&mut *c)
             .await)?;

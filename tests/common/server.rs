@@ -46,9 +46,14 @@ pub fn test_pg() -> Option<String> {
 /// `POSETRACK_TEST_PG` server (created here; `scripts/test` drops the `pt_t_` databases of
 /// earlier runs), else a new SQLite file.
 pub async fn fresh_db(name: &str) -> String {
-    let Some(base) = test_pg() else {
-        return fresh_dir(name).join("posetrack.db").display().to_string();
-    };
+    match test_pg() {
+        Some(base) => fresh_pg_db(&base, name).await,
+        None => fresh_dir(name).join("posetrack.db").display().to_string(),
+    }
+}
+
+/// A new database on the PostgreSQL server `base` (`postgres://user@host:port`); its URL.
+pub async fn fresh_pg_db(base: &str, name: &str) -> String {
     use sqlx::Connection;
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
     let clean: String = name
@@ -65,7 +70,7 @@ pub async fn fresh_db(name: &str) -> String {
     let db = format!("pt_t_{clean}_{}_{n}", std::process::id());
     let mut c = sqlx::PgConnection::connect(&format!("{base}/postgres"))
         .await
-        .unwrap_or_else(|e| panic!("POSETRACK_TEST_PG={base}: {e}"));
+        .unwrap_or_else(|e| panic!("PostgreSQL at {base} (scripts/services starts it): {e}"));
     sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {db}")))
         .execute(&mut c)
         .await
@@ -166,6 +171,7 @@ impl TestServer {
             metrics_token: Some(METRICS_TOKEN.into()),
             shed_after_ms,
             retention_days: None,
+            nats: None,
         })
         .await
         .expect("server starts");
