@@ -9,6 +9,8 @@
 //! `postgres://postgres@127.0.0.1:5432`) and NATS
 //! (`POSETRACK_TEST_NATS`, default `nats://127.0.0.1:4222`); `scripts/test` starts both where
 //! they are not running. Without them the test fails, naming what is missing.
+// Replica i, gateway i, subject i and operator i go together: one index over parallel arrays.
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 
@@ -220,7 +222,7 @@ async fn three_replicas_share_the_work_and_a_killed_one_loses_nothing() {
     }
     // A few more samples everywhere after the writers' 250 ms, so some estimates are durable.
     tokio::time::sleep(Duration::from_millis(400)).await;
-    let mut durable_before = vec![-1; 3];
+    let mut durable_before = [-1; 3];
     for i in 0..3 {
         durable_before[i] = stream(&mut gws[i], &samples, first, first + 5, &mut received[i]).await;
     }
