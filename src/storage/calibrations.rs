@@ -1,4 +1,4 @@
-//! Stored sensor-to-segment calibrations (`migrations/0005_calibrations.sql`): versioned per
+//! Stored sensor-to-segment calibrations (`migrations/sqlite/0005_calibrations.sql`): versioned per
 //! subject like models, immutable, the engine's JSON kept whole; which calibration a session is
 //! trained and evaluated with (at most one per session); and the subject's active one. Row
 //! types only: parsing the body and every check are the service's

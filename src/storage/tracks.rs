@@ -1,4 +1,4 @@
-//! Stored track results (`migrations/0004_tracks.sql`): one row per finished track job, with the
+//! Stored track results (`migrations/sqlite/0004_tracks.sql`): one row per finished track job, with the
 //! track's JSON and its summary. The job itself is an ordinary row of `jobs`.
 
 use super::{Result, Store, StoreError, json_col, not_found, now_ms, on_pool};
