@@ -927,6 +927,24 @@ async fn a_failed_first_start_does_not_lock_the_operator_out() {
         .unwrap();
     let lost = s1.admin_token.clone().unwrap();
     s1.shutdown().await;
+    if common::server::is_pg(&db) {
+        // On PostgreSQL an unshown token younger than the grace may be another replica's, being
+        // printed at this moment: a start within it keeps it and prints none. Once it is older,
+        // a start replaces it (the operator waits a minute at most, never locked out).
+        let s = Server::start(ServerConfig::new(&db, "127.0.0.1:0"))
+            .await
+            .unwrap();
+        assert!(s.admin_token.is_none(), "a young unshown token is kept");
+        s.shutdown().await;
+        common::server::raw_exec(
+            &db,
+            &format!(
+                "UPDATE tokens SET created_at = created_at - {} WHERE unshown",
+                posetrack::storage::UNSHOWN_GRACE_MS + 1
+            ),
+        )
+        .await;
+    }
     let s2 = Server::start(ServerConfig::new(&db, "127.0.0.1:0"))
         .await
         .unwrap();

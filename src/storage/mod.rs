@@ -55,7 +55,7 @@ pub use tracks::{NewTrack, TrackRow};
 mod calibrations;
 pub use calibrations::{CalibrationRow, NewCalibration};
 mod tokens;
-pub use tokens::{Role, TokenInfo};
+pub use tokens::{Role, TokenInfo, UNSHOWN_GRACE_MS};
 mod subjects;
 pub use subjects::SubjectRow;
 mod sessions;
