@@ -45,7 +45,6 @@ pub enum BusError {
 /// A replica's connection to the others.
 pub struct Bus {
     client: async_nats::Client,
-    url: String,
 }
 
 impl Bus {
@@ -71,10 +70,7 @@ impl Bus {
         let control = client.subscribe(CONTROL.to_string()).await?;
         tokio::spawn(forward(client.clone(), replica.clone(), outbox));
         tokio::spawn(receive(replica, hub, positions, control));
-        Ok(Arc::new(Bus {
-            client,
-            url: url.to_string(),
-        }))
+        Ok(Arc::new(Bus { client }))
     }
 
     /// `connected`, `pending` (connecting) or `disconnected`.
@@ -84,10 +80,6 @@ impl Bus {
             async_nats::connection::State::Pending => "pending",
             async_nats::connection::State::Disconnected => "disconnected",
         }
-    }
-
-    pub fn url(&self) -> &str {
-        &self.url
     }
 }
 

@@ -424,29 +424,32 @@ impl Store {
             })?;
             durable.extend(rows);
         }
-        let mut left_out = 0usize;
-        let mut fresh: Vec<BlockWrite> = Vec::with_capacity(blocks.len());
-        for b in blocks {
+        let skip_of = |b: &BlockWrite| {
             let d = durable.get(&b.stream).copied().unwrap_or(-1);
-            let skip = (d + 1 - b.first_seq).clamp(0, b.estimates.len() as i64) as usize;
-            left_out += skip;
-            if skip == 0 {
-                fresh.push(b.clone());
-            } else if skip < b.estimates.len() {
-                fresh.push(BlockWrite {
-                    first_seq: b.first_seq + skip as i64,
-                    estimates: b.estimates[skip..].to_vec(),
-                    ..b.clone()
-                });
-            }
-        }
-        if left_out > 0 {
+            (d + 1 - b.first_seq).clamp(0, b.estimates.len() as i64) as usize
+        };
+        let left_out: usize = blocks.iter().map(skip_of).sum();
+        if left_out == 0 {
+            // The lone writer's case: the blocks as they are, no copy.
+            insert_blocks(&mut tx, blocks).await?;
+        } else {
             tracing::warn!(
                 estimates = left_out,
                 "estimates already stored by another writer were left out"
             );
+            let fresh: Vec<BlockWrite> = blocks
+                .iter()
+                .filter_map(|b| {
+                    let skip = skip_of(b);
+                    (skip < b.estimates.len()).then(|| BlockWrite {
+                        first_seq: b.first_seq + skip as i64,
+                        estimates: b.estimates[skip..].to_vec(),
+                        ..*b
+                    })
+                })
+                .collect();
+            insert_blocks(&mut tx, &fresh).await?;
         }
-        insert_blocks(&mut tx, &fresh).await?;
         // One UPDATE ... FROM (VALUES ...) per 100 streams (3 parameters each, after the time).
         let now = now_ms();
         for chunk in checkpoints.chunks(100) {

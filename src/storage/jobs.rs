@@ -127,17 +127,6 @@ impl Store {
         row.try_into()
     }
 
-    /// Jobs not finished (queued or running), oldest first.
-    pub async fn unfinished_jobs(&self) -> Result<Vec<JobRow>> {
-        let rows: Vec<JobRecord> = on_pool!(self, p => sqlx::query_as(AssertSqlSafe(format!(
-            "SELECT {} FROM jobs WHERE status IN ('queued', 'running') ORDER BY id",
-            Self::JOB_COLS
-        )))
-        .fetch_all(p)
-        .await)?;
-        rows.into_iter().map(JobRow::try_from).collect()
-    }
-
     /// Claims the oldest job that is queued, or running under a lease that ran out (its process
     /// died), for `owner` until `now + lease_ms`, and marks it running. On PostgreSQL the
     /// candidate row is locked with `FOR UPDATE SKIP LOCKED`, so replicas claiming at once take
@@ -231,31 +220,5 @@ impl Store {
         .await
         .map(|r| r.rows_affected()))?;
         Ok(n == 1)
-    }
-
-    /// Records a job's state.
-    pub async fn update_job(
-        &self,
-        id: i64,
-        status: JobStatus,
-        progress: f64,
-        stage: Option<&str>,
-        error: Option<&str>,
-        model_version: Option<i64>,
-    ) -> Result<()> {
-        on_pool!(self, p => sqlx::query(
-            "UPDATE jobs SET status = $1, progress = $2, stage = $3, error = $4, model_version = $5, \
-             updated_at = $6 WHERE id = $7",
-        )
-        .bind(status.as_str())
-        .bind(progress)
-        .bind(stage)
-        .bind(error)
-        .bind(model_version)
-        .bind(now_ms())
-        .bind(id)
-        .execute(p)
-        .await.map(|r| r.rows_affected()))?;
-        Ok(())
     }
 }
