@@ -29,6 +29,13 @@
 //! - `--drain-s D` [30]: after the end every gateway sends `close` and waits at most D seconds
 //!   (from the end) for `closed`.
 //! - `--out FILE` [target/live/live-<unix time>.json]: every figure as JSON.
+//! - `--replicas K` [1], `--pg URL`, `--nats URL` (issue 12): posetrack as K replicas sharing one
+//!   PostgreSQL and one NATS. `--pg` is a server URL without a database
+//!   (`postgres://postgres@127.0.0.1:5432`): each round creates a fresh database on it (dropped
+//!   after, unless `--keep-db`). More than one replica needs both. Gateway g connects to replica
+//!   g mod K (what a load balancer's round robin does); the setup goes through replica 0. The
+//!   server CPU is the replicas' sum, and PostgreSQL's and NATS's own CPU (every process named
+//!   `postgres` or `nats-server`) is reported beside it as "backing CPU".
 //! - `--train 16_11,16_13`, `--replay 16_12` (S16 trials of
 //!   `$POSETRACK_DATA/cmu/subject16_snu_retargeted_30fps`, default `../shared/data`; `--data DIR`
 //!   overrides), `--clusters K`, `--restarts R` (training parameters, default the service's),
@@ -104,8 +111,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 use support::{
-    Hist, SetupParams, Trial, clk_tck, free_port, loadavg1, machine_cpu, proc_stats, raise_nofile,
-    server_binary, setup, start_process, start_server, stop_server, unix_now,
+    Hist, ServerProc, SetupParams, Trial, clk_tck, free_port, loadavg1, machine_cpu, proc_stats,
+    raise_nofile, server_binary, setup, start_process, start_server_with, stop_server,
+    ticks_between, ticks_of_named, unix_now,
 };
 use tokio::sync::watch;
 use tokio::time::sleep;
@@ -152,12 +160,16 @@ struct Config {
     data: PathBuf,
     out: Option<PathBuf>,
     keep_db: bool,
+    replicas: usize,
+    pg: Option<String>,
+    nats: Option<String>,
 }
 
 const USAGE: &str = "usage: cargo bench --bench live -- [--gateways N] [--rate-hz R] [--batch B] \
     [--duration-s S] [--warmup-s W] [--rounds K] [--target both|posetrack|peer] [--threads T] \
     [--window-s X] [--drain-s D] [--train 16_11,16_13] [--replay 16_12] [--clusters K] \
-    [--restarts R] [--setup-concurrency C] [--data DIR] [--out FILE] [--keep-db]";
+    [--restarts R] [--setup-concurrency C] [--data DIR] [--out FILE] [--keep-db] \
+    [--replicas K --pg postgres://HOST:PORT --nats nats://HOST:PORT]";
 
 fn num<T: std::str::FromStr>(name: &str, s: String) -> Result<T, String> {
     s.parse().map_err(|_| format!("{name}: bad value {s:?}"))
@@ -185,6 +197,9 @@ fn parse_args(args: Vec<String>) -> Result<Config, String> {
             .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data")),
         out: None,
         keep_db: false,
+        replicas: 1,
+        pg: None,
+        nats: None,
     };
     let mut args = args.into_iter();
     while let Some(a) = args.next() {
@@ -216,6 +231,9 @@ fn parse_args(args: Vec<String>) -> Result<Config, String> {
             "--data" => c.data = PathBuf::from(val(&a)?),
             "--out" => c.out = Some(PathBuf::from(val(&a)?)),
             "--keep-db" => c.keep_db = true,
+            "--replicas" => c.replicas = num(&a, val(&a)?)?,
+            "--pg" => c.pg = Some(val(&a)?.trim_end_matches('/').to_string()),
+            "--nats" => c.nats = Some(val(&a)?),
             "-h" | "--help" => return Err(USAGE.into()),
             other if other.starts_with("--") => return Err(format!("unknown option {other}")),
             _ => {} // a filter cargo may pass
@@ -237,6 +255,12 @@ fn parse_args(args: Vec<String>) -> Result<Config, String> {
              must be positive"
                 .into(),
         );
+    }
+    if c.replicas == 0 {
+        return Err("--replicas must be positive".into());
+    }
+    if c.replicas > 1 && (c.pg.is_none() || c.nats.is_none()) {
+        return Err("--replicas above 1 needs --pg and --nats (replicas share both)".into());
     }
     if !(0.0..c.duration_s).contains(&c.warmup_s) {
         return Err("--warmup-s must lie in [0, --duration-s)".into());
@@ -427,7 +451,8 @@ async fn peer_conn(sock: tokio::net::TcpStream, devices: Arc<Vec<String>>, strea
 struct Common {
     cfg: Config,
     trial: Trial,
-    ws_url: String,
+    /// One per replica (the peer: one); gateway g uses `ws_urls[g % len]`.
+    ws_urls: Vec<String>,
     token: Option<String>,
     subjects: Vec<i64>,
     /// Gateways whose open is over (opened or failed).
@@ -506,9 +531,8 @@ fn client_config() -> tokio_tungstenite::tungstenite::protocol::WebSocketConfig 
     tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default().read_buffer_size(16 * 1024)
 }
 
-async fn connect(c: &Common) -> Result<Ws, String> {
-    let mut req = c
-        .ws_url
+async fn connect(c: &Common, g: usize) -> Result<Ws, String> {
+    let mut req = c.ws_urls[g % c.ws_urls.len()]
         .as_str()
         .into_client_request()
         .map_err(|e| e.to_string())?;
@@ -532,7 +556,7 @@ async fn connect(c: &Common) -> Result<Ws, String> {
 
 /// Connects, sends `open`, waits for `opened` (30 s). Err(retry?, why).
 async fn open(c: &Common, st: &mut Gw, subject: i64) -> Result<Ws, (bool, String)> {
-    let mut ws = connect(c).await.map_err(|e| (true, e))?;
+    let mut ws = connect(c, st.g).await.map_err(|e| (true, e))?;
     let msg = format!(
         r#"{{"type":"open","subject_id":{subject},"initial_position":[0.0,0.0,1.0],"initial_heading":0.0}}"#
     );
@@ -950,47 +974,162 @@ fn generator_thread(c: Arc<Common>, k: usize) -> ThreadOut {
 // ---------------------------------------------------------------------------------------------
 // Durability: the only SQL that knows the estimates table's schema
 
-type Db = sqlx::sqlite::SqliteConnection;
-
-/// The stored seqs of one stream, ascending (duplicates included, if the schema allowed any).
-async fn stored_seqs(conn: &mut Db, stream_id: &str) -> Result<Vec<i64>, String> {
-    // Blocks of consecutive seqs (schema 3): each (first_seq, n) stands for n seqs.
-    let blocks: Vec<(i64, i64)> = sqlx::query_as(
-        "SELECT b.first_seq, b.n FROM estimate_blocks b JOIN streams s ON s.num = b.stream \
-         WHERE s.id = ? ORDER BY b.first_seq",
-    )
-    .bind(stream_id)
-    .fetch_all(conn)
-    .await
-    .map_err(|e| e.to_string())?;
-    Ok(blocks.iter().flat_map(|&(f, n)| f..f + n).collect())
+/// Where a round's database lives: a SQLite file in a fresh directory, or a fresh database on
+/// a PostgreSQL server (`--pg`).
+enum DbTarget {
+    Sqlite { dir: PathBuf, file: PathBuf },
+    Pg { server: String, name: String },
 }
 
-/// Stored estimates, all streams.
-async fn stored_rows(conn: &mut Db) -> Result<i64, String> {
-    sqlx::query_scalar("SELECT COALESCE(SUM(n), 0) FROM estimate_blocks")
-        .fetch_one(conn)
+impl DbTarget {
+    /// The `--db` argument of the replicas.
+    fn arg(&self) -> std::ffi::OsString {
+        match self {
+            DbTarget::Sqlite { file, .. } => file.clone().into_os_string(),
+            DbTarget::Pg { server, name } => format!("{server}/{name}").into(),
+        }
+    }
+
+    async fn create(cfg: &Config, stamp: u64, tag: &str) -> Result<DbTarget, String> {
+        match &cfg.pg {
+            None => {
+                let dir = std::env::temp_dir().join(format!(
+                    "posetrack-live-{}-{stamp}-{tag}",
+                    std::process::id()
+                ));
+                let _ = std::fs::remove_dir_all(&dir);
+                std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+                let file = dir.join("posetrack.db");
+                Ok(DbTarget::Sqlite { dir, file })
+            }
+            Some(server) => {
+                let name = format!(
+                    "pt_live_{}_{stamp}_{}",
+                    std::process::id(),
+                    tag.replace('-', "_")
+                );
+                pg_admin(server, &format!("CREATE DATABASE {name}")).await?;
+                Ok(DbTarget::Pg {
+                    server: server.clone(),
+                    name,
+                })
+            }
+        }
+    }
+
+    /// Bytes on disk: main file + `-wal`, or `pg_database_size`.
+    async fn bytes(&self) -> u64 {
+        match self {
+            DbTarget::Sqlite { file, .. } => {
+                let size = |p: &Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
+                let mut wal = file.as_os_str().to_owned();
+                wal.push("-wal");
+                size(file) + size(Path::new(&wal))
+            }
+            DbTarget::Pg { server, name } => {
+                use sqlx::Connection;
+                let Ok(mut c) = sqlx::PgConnection::connect(&format!("{server}/{name}")).await
+                else {
+                    return 0;
+                };
+                let b: Option<i64> =
+                    sqlx::query_scalar("SELECT pg_database_size(current_database())")
+                        .fetch_one(&mut c)
+                        .await
+                        .ok();
+                let _ = c.close().await;
+                b.unwrap_or(0).max(0) as u64
+            }
+        }
+    }
+
+    fn remove(&self) -> impl std::future::Future<Output = ()> + '_ {
+        async move {
+            match self {
+                DbTarget::Sqlite { dir, .. } => {
+                    let _ = std::fs::remove_dir_all(dir);
+                }
+                DbTarget::Pg { server, name } => {
+                    if let Err(e) = pg_admin(
+                        server,
+                        &format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"),
+                    )
+                    .await
+                    {
+                        println!("could not drop {name}: {e}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One statement on the server's `postgres` database (CREATE/DROP DATABASE).
+async fn pg_admin(server: &str, sql: &str) -> Result<(), String> {
+    use sqlx::Connection;
+    let mut c = sqlx::PgConnection::connect(&format!("{server}/postgres"))
         .await
-        .map_err(|e| e.to_string())
+        .map_err(|e| format!("{server}: {e}"))?;
+    // The statement names a database the bench made up (digits and underscores).
+    sqlx::query(sqlx::AssertSqlSafe(sql.to_string()))
+        .execute(&mut c)
+        .await
+        .map_err(|e| format!("{sql}: {e}"))?;
+    let _ = c.close().await;
+    Ok(())
 }
 
-/// Bytes of the estimates table and its indexes (SQLite's `dbstat`, where compiled in).
-async fn estimate_bytes(conn: &mut Db) -> Result<i64, String> {
-    sqlx::query_scalar(
-        "SELECT COALESCE(SUM(pgsize), 0) FROM dbstat WHERE name IN \
-         (SELECT name FROM sqlite_master WHERE tbl_name = 'estimate_blocks')",
-    )
-    .fetch_one(conn)
-    .await
-    .map_err(|e| e.to_string())
-}
-
-/// Main file + `-wal`, bytes.
-fn db_bytes(db: &Path) -> u64 {
-    let size = |p: &Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
-    let mut wal = db.as_os_str().to_owned();
-    wal.push("-wal");
-    size(db) + size(Path::new(&wal))
+/// Every stored block, (stream id, first_seq, n), and the bytes of the estimates table with
+/// its indexes (SQLite's `dbstat` where compiled in; PostgreSQL's partitions with their TOAST
+/// and indexes). The only SQL that knows the estimates table's schema.
+async fn stored_blocks(
+    db: &DbTarget,
+) -> Result<(Vec<(String, i64, i64)>, Result<i64, String>), String> {
+    use sqlx::Connection;
+    const BLOCKS: &str =
+        "SELECT s.id, b.first_seq, b.n FROM estimate_blocks b JOIN streams s ON s.num = b.stream";
+    let err = |e: sqlx::Error| e.to_string();
+    match db {
+        DbTarget::Sqlite { file, .. } => {
+            let opts = sqlx::sqlite::SqliteConnectOptions::new()
+                .filename(file)
+                .read_only(true);
+            let mut c = sqlx::SqliteConnection::connect_with(&opts)
+                .await
+                .map_err(|e| format!("{}: {e}", file.display()))?;
+            let blocks = sqlx::query_as(BLOCKS)
+                .fetch_all(&mut c)
+                .await
+                .map_err(err)?;
+            let bytes = sqlx::query_scalar(
+                "SELECT COALESCE(SUM(pgsize), 0) FROM dbstat WHERE name IN \
+                 (SELECT name FROM sqlite_master WHERE tbl_name = 'estimate_blocks')",
+            )
+            .fetch_one(&mut c)
+            .await
+            .map_err(err);
+            let _ = c.close().await;
+            Ok((blocks, bytes))
+        }
+        DbTarget::Pg { server, name } => {
+            let mut c = sqlx::PgConnection::connect(&format!("{server}/{name}"))
+                .await
+                .map_err(err)?;
+            let blocks = sqlx::query_as(BLOCKS)
+                .fetch_all(&mut c)
+                .await
+                .map_err(err)?;
+            let bytes = sqlx::query_scalar(
+                "SELECT CAST(COALESCE(SUM(pg_total_relation_size(inhrelid)), 0) AS BIGINT) \
+                 FROM pg_inherits WHERE inhparent = 'estimate_blocks'::regclass",
+            )
+            .fetch_one(&mut c)
+            .await
+            .map_err(err);
+            let _ = c.close().await;
+            Ok((blocks, bytes))
+        }
+    }
 }
 
 #[derive(Default)]
@@ -1007,21 +1146,19 @@ struct Durability {
     estimates_table_error: Option<String>,
 }
 
-async fn verify(db: &Path, gws: &[Gw]) -> Result<Durability, String> {
-    use sqlx::Connection;
-    let opts = sqlx::sqlite::SqliteConnectOptions::new()
-        .filename(db)
-        .read_only(true);
-    let mut conn = Db::connect_with(&opts)
-        .await
-        .map_err(|e| format!("{}: {e}", db.display()))?;
+async fn verify(db: &DbTarget, gws: &[Gw]) -> Result<Durability, String> {
+    let (blocks, table_bytes) = stored_blocks(db).await?;
     let mut d = Durability {
-        rows: stored_rows(&mut conn).await?,
+        rows: blocks.iter().map(|b| b.2).sum(),
         ..Durability::default()
     };
-    match estimate_bytes(&mut conn).await {
+    match table_bytes {
         Ok(b) => d.estimates_table_bytes = Some(b),
         Err(e) => d.estimates_table_error = Some(e),
+    }
+    let mut by_stream: std::collections::HashMap<&str, Vec<(i64, i64)>> = Default::default();
+    for (id, f, n) in &blocks {
+        by_stream.entry(id.as_str()).or_default().push((*f, *n));
     }
     for g in gws {
         if g.stream_id.is_empty() {
@@ -1032,7 +1169,11 @@ async fn verify(db: &Path, gws: &[Gw]) -> Result<Durability, String> {
         d.expected += n;
         let mut seen = vec![0u32; n as usize];
         let before = (d.missing, d.duplicated, d.extra);
-        for s in stored_seqs(&mut conn, &g.stream_id).await? {
+        let stored = by_stream
+            .get(g.stream_id.as_str())
+            .map(Vec::as_slice)
+            .unwrap_or(&[]);
+        for s in stored.iter().flat_map(|&(f, n)| f..f + n) {
             if s < 0 || s as u64 >= n {
                 d.extra += 1;
                 continue;
@@ -1056,23 +1197,110 @@ async fn verify(db: &Path, gws: &[Gw]) -> Result<Durability, String> {
             }
         }
     }
-    let _ = conn.close().await;
     Ok(d)
 }
 
 // ---------------------------------------------------------------------------------------------
 // One run of one target
 
-/// (process ticks, generator ticks, machine (busy, total), instant)
-type Snap = (Option<u64>, u64, Option<(u64, u64)>, Instant);
+/// (the server processes' ticks (summed), generator ticks, machine (busy, total), instant,
+/// ticks of PostgreSQL's and NATS's processes by pid)
+type Snap = (
+    Option<u64>,
+    u64,
+    Option<(u64, u64)>,
+    Instant,
+    BTreeMap<u32, u64>,
+);
 
-fn snap(pid: u32) -> Snap {
+/// The processes a run leans on besides the server: their CPU is the "backing CPU".
+const BACKING: [&str; 2] = ["postgres", "nats-server"];
+
+fn snap(pids: &[u32]) -> Snap {
     (
-        proc_stats(&pid.to_string()).map(|s| s.1),
+        pids.iter()
+            .map(|p| proc_stats(&p.to_string()).map(|s| s.1))
+            .sum(),
         proc_stats("self").map(|s| s.1).unwrap_or(0),
         machine_cpu(),
         Instant::now(),
+        ticks_of_named(&BACKING),
     )
+}
+
+/// Starts the round's replicas on `db`: the first alone (it migrates the fresh database and
+/// prints the admin token), then the others.
+async fn start_replicas(
+    cfg: &Config,
+    bin: &Path,
+    db: &DbTarget,
+    log: &Path,
+) -> Result<Vec<ServerProc>, String> {
+    let mut extra = Vec::new();
+    if let Some(n) = &cfg.nats {
+        extra.extend(["--nats".to_string(), n.clone()]);
+    }
+    let mut procs = Vec::new();
+    for _ in 0..cfg.replicas {
+        let (b, d, l, x) = (
+            bin.to_path_buf(),
+            db.arg(),
+            log.to_path_buf(),
+            extra.clone(),
+        );
+        let bind = format!("127.0.0.1:{}", free_port());
+        let p = tokio::task::spawn_blocking(move || start_server_with(&b, &d, &bind, &l, &x))
+            .await
+            .map_err(|e| e.to_string())??;
+        procs.push(p);
+    }
+    Ok(procs)
+}
+
+/// The shed, sample and NATS counters of every replica's `/metrics` (prefixed `[replica i]`
+/// when there are several).
+async fn scrape(procs: &[ServerProc], admin: &str) -> (Vec<String>, Option<String>) {
+    let mut lines = Vec::new();
+    let mut error = None;
+    for (i, p) in procs.iter().enumerate() {
+        let r = reqwest::Client::new()
+            .get(format!("http://{}/metrics", p.addr))
+            .bearer_auth(admin)
+            .timeout(Duration::from_secs(10))
+            .send()
+            .await;
+        match r.map(|r| r.text()) {
+            Ok(t) => match t.await {
+                Ok(t) => lines.extend(
+                    t.lines()
+                        .filter(|l| {
+                            l.starts_with("posetrack_gateway_shed")
+                                || l.starts_with("posetrack_samples")
+                                || l.starts_with("posetrack_nats")
+                        })
+                        .map(|l| {
+                            if procs.len() > 1 {
+                                format!("[replica {i}] {l}")
+                            } else {
+                                l.to_string()
+                            }
+                        }),
+                ),
+                Err(e) => error = Some(e.to_string()),
+            },
+            Err(e) => error = Some(e.to_string()),
+        }
+    }
+    (lines, error)
+}
+
+/// The table's name of a target: `posetrack`, or with its backend and replicas
+/// (`posetrack pg x3`).
+fn label(cfg: &Config, target: Target) -> String {
+    match (target, &cfg.pg) {
+        (Target::Posetrack, Some(_)) => format!("posetrack pg x{}", cfg.replicas),
+        _ => target.name().to_string(),
+    }
 }
 
 struct RunOut {
@@ -1118,11 +1346,11 @@ async fn run_target(
         log.display()
     );
     let trial = base_trial.fresh();
-    let mut db_dir = None;
+    let mut db_target = None;
     let mut setup_json = Value::Null;
     let mut admin = None;
     let mut size_after_setup = None;
-    let (proc_, token, subjects) = match target {
+    let (procs, token, subjects) = match target {
         Target::Peer => {
             let exe = std::env::current_exe().map_err(|e| e.to_string())?;
             let mut cmd = Command::new(exe);
@@ -1132,27 +1360,16 @@ async fn run_target(
             let p = tokio::task::spawn_blocking(move || start_process(cmd, &log))
                 .await
                 .map_err(|e| e.to_string())??;
-            (p, None, (1..=cfg.gateways as i64).collect::<Vec<_>>())
+            (vec![p], None, (1..=cfg.gateways as i64).collect::<Vec<_>>())
         }
         Target::Posetrack => {
-            let dir = std::env::temp_dir().join(format!(
-                "posetrack-live-{}-{}-{tag}",
-                std::process::id(),
-                paths.stamp
-            ));
-            let _ = std::fs::remove_dir_all(&dir);
-            std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
-            let db = dir.join("posetrack.db");
-            let (b, d, l) = (paths.bin.clone(), db.clone(), log.clone());
-            let bind = format!("127.0.0.1:{}", free_port());
-            let p = tokio::task::spawn_blocking(move || start_server(&b, &d, &bind, &l))
-                .await
-                .map_err(|e| e.to_string())??;
-            let a = p
+            let db = DbTarget::create(cfg, paths.stamp, &tag).await?;
+            let procs = start_replicas(cfg, &paths.bin, &db, &log).await?;
+            let a = procs[0]
                 .token
                 .clone()
                 .ok_or("the fresh database printed no admin token")?;
-            let base = format!("http://{}", p.addr);
+            let base = format!("http://{}", procs[0].addr);
             let params = SetupParams {
                 subjects: cfg.gateways,
                 data: &cfg.data,
@@ -1171,19 +1388,29 @@ async fn run_target(
                 su.train_s
             );
             setup_json = json!({"seconds": su.total_s, "uploads_s": su.upload_s, "training_after_s": su.train_s});
-            size_after_setup = Some(db_bytes(&db));
+            size_after_setup = Some(db.bytes().await);
             admin = Some(a);
-            db_dir = Some((dir, db));
-            (p, Some(su.gateway_token), su.subjects)
+            db_target = Some(db);
+            (procs, Some(su.gateway_token), su.subjects)
         }
     };
-    let pid = proc_.child.id();
-    println!("{} listening on {} (pid {pid})", target.name(), proc_.addr);
+    let pids: Vec<u32> = procs.iter().map(|p| p.child.id()).collect();
+    for p in &procs {
+        println!(
+            "{} listening on {} (pid {})",
+            target.name(),
+            p.addr,
+            p.child.id()
+        );
+    }
     let (start_tx, start_rx) = watch::channel(None);
     let c = Arc::new(Common {
         cfg: cfg.clone(),
         trial,
-        ws_url: format!("ws://{}/api/v1/ws/gateway", proc_.addr),
+        ws_urls: procs
+            .iter()
+            .map(|p| format!("ws://{}/api/v1/ws/gateway", p.addr))
+            .collect(),
         token,
         subjects,
         opened: AtomicUsize::new(0),
@@ -1211,9 +1438,9 @@ async fn run_target(
     let w0 = t0 + Duration::from_secs_f64(cfg.warmup_s);
     let w1 = t0 + Duration::from_secs_f64(cfg.duration_s);
     tokio::time::sleep_until(w0.into()).await;
-    let s0 = snap(pid);
+    let s0 = snap(&pids);
     tokio::time::sleep_until(w1.into()).await;
-    let s1 = snap(pid);
+    let s1 = snap(&pids);
     let load1 = loadavg1();
     let outs = tokio::task::spawn_blocking(move || {
         threads
@@ -1237,40 +1464,22 @@ async fn run_target(
     }
     gws.sort_by_key(|g| g.g);
 
-    // The server's counters, then stop it.
-    let mut metrics_lines: Vec<String> = Vec::new();
-    let mut metrics_error = None;
-    if let Some(a) = &admin {
-        let r = reqwest::Client::new()
-            .get(format!("http://{}/metrics", proc_.addr))
-            .bearer_auth(a)
-            .timeout(Duration::from_secs(10))
-            .send()
-            .await;
-        match r {
-            Ok(r) => match r.text().await {
-                Ok(t) => {
-                    metrics_lines = t
-                        .lines()
-                        .filter(|l| {
-                            l.starts_with("posetrack_gateway_shed")
-                                || l.starts_with("posetrack_samples")
-                        })
-                        .map(str::to_string)
-                        .collect()
-                }
-                Err(e) => metrics_error = Some(e.to_string()),
-            },
-            Err(e) => metrics_error = Some(e.to_string()),
-        }
+    // The servers' counters, then stop them.
+    let (metrics_lines, metrics_error) = match &admin {
+        Some(a) => scrape(&procs, a).await,
+        None => (Vec::new(), None),
+    };
+    let mut stops = Vec::new();
+    for p in procs {
+        let (stop_status, stop_s) = tokio::task::spawn_blocking(move || stop_server(p))
+            .await
+            .map_err(|e| e.to_string())?;
+        println!(
+            "{} stopped with SIGTERM in {stop_s:.2} s ({stop_status})",
+            target.name()
+        );
+        stops.push(json!({"status": stop_status, "seconds": stop_s}));
     }
-    let (stop_status, stop_s) = tokio::task::spawn_blocking(move || stop_server(proc_))
-        .await
-        .map_err(|e| e.to_string())?;
-    println!(
-        "{} stopped with SIGTERM in {stop_s:.2} s ({stop_status})",
-        target.name()
-    );
 
     // Figures of the window.
     let win_s = (s1.3 - s0.3).as_secs_f64();
@@ -1291,6 +1500,12 @@ async fn run_target(
         _ => f64::NAN,
     };
     let gen_pct = s1.1.saturating_sub(s0.1) as f64 / tck / win_s * 100.0;
+    let backing_pct = ticks_between(&s0.4, &s1.4) as f64 / tck / win_s * 100.0;
+    let backing_us = if answered > 0 {
+        ticks_between(&s0.4, &s1.4) as f64 / tck * 1e6 / answered as f64
+    } else {
+        f64::NAN
+    };
     let idle_pct = match (s0.2, s1.2) {
         (Some((b0, t0)), Some((b1, t1))) if t1 > t0 => {
             100.0 - (b1 - b0) as f64 / (t1 - t0) as f64 * 100.0
@@ -1331,8 +1546,8 @@ async fn run_target(
     // Durability.
     let mut dur_json = Value::Null;
     let mut durability_row = None;
-    if let Some((dir, db)) = &db_dir {
-        let bytes = db_bytes(db);
+    if let Some(db) = &db_target {
+        let bytes = db.bytes().await;
         let vt = Instant::now();
         let v = verify(db, &gws).await;
         let verify_s = vt.elapsed().as_secs_f64();
@@ -1365,7 +1580,7 @@ async fn run_target(
                     "expected_rows": d.expected, "missing": d.missing, "duplicated": d.duplicated,
                     "extra_beyond_answered": d.extra, "streams_with_problems": d.streams_bad,
                     "examples": d.examples, "seconds": verify_s,
-                    "db_bytes_main_plus_wal": bytes, "db_bytes_after_setup": size_after_setup,
+                    "db_bytes_main_plus_wal_or_database": bytes, "db_bytes_after_setup": size_after_setup,
                     "mb_per_million_estimates_whole_file": mb_total,
                     "mb_per_million_estimates_growth_since_setup": mb_growth,
                     "mb_per_million_estimates_table_and_indexes": mb_table,
@@ -1376,7 +1591,7 @@ async fn run_target(
             Err(e) => json!({"error": e}),
         };
         if !cfg.keep_db {
-            let _ = std::fs::remove_dir_all(dir);
+            db.remove().await;
         }
     }
 
@@ -1416,10 +1631,24 @@ async fn run_target(
         "drain_s": drain_s,
         "ends": ends,
         "disconnects": disconnects,
-        "stop": {"status": stop_status, "seconds": stop_s},
+        "stop": stops,
         "metrics": metrics_lines, "metrics_error": metrics_error,
         "durability": dur_json,
     });
+    let mut json = json;
+    json["backing_cpu_pct"] = json!(backing_pct);
+    json["backing_cpu_us_per_answered_sample"] = json!(backing_us);
+    json["replicas"] = json!(if target == Target::Posetrack {
+        cfg.replicas
+    } else {
+        1
+    });
+    json["backend"] = json!(match (target, &cfg.pg) {
+        (Target::Peer, _) => "none",
+        (Target::Posetrack, None) => "sqlite",
+        (Target::Posetrack, Some(_)) => "postgres",
+    });
+    json["nats"] = json!(target == Target::Posetrack && cfg.nats.is_some());
     println!(
         "window {win_s:.1} s: offered {:.0}/s, answered {answered_s:.0}/s, shed {:.0}/s, held {held}; latency {}",
         offered as f64 / win_s,
@@ -1444,7 +1673,7 @@ async fn run_target(
     }
     let row = vec![
         round.to_string(),
-        target.name().into(),
+        label(cfg, target),
         cfg.gateways.to_string(),
         f(cfg.rate_hz, 0),
         cfg.batch.to_string(),
@@ -1459,6 +1688,8 @@ async fn run_target(
         f(srv_pct, 0),
         f(us_per_sample, 1),
         f(gen_pct, 0),
+        f(backing_pct, 0),
+        f(backing_us, 1),
         f(idle_pct, 0),
     ];
     Ok(RunOut {
@@ -1565,6 +1796,8 @@ async fn run(cfg: Config) -> Result<(), String> {
             "server CPU %",
             "µs/sample",
             "generator CPU %",
+            "backing CPU %",
+            "backing µs/sample",
             "machine idle %",
             "answered vs peer",
             "p99 vs peer",
@@ -1598,6 +1831,7 @@ async fn run(cfg: Config) -> Result<(), String> {
             "threads": cfg.threads, "window_s": cfg.window_s, "drain_s": cfg.drain_s,
             "train": cfg.train, "replay": cfg.replay, "clusters": cfg.clusters,
             "kmeans_restarts": cfg.restarts,
+            "replicas": cfg.replicas, "pg": cfg.pg, "nats": cfg.nats,
         },
         "machine": {
             "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),

@@ -1038,6 +1038,20 @@ async fn metrics_are_scraped_and_parsed() {
                 || m.metric == "posetrack_estimate_latency_seconds"),
         "the latency histogram"
     );
+    // This replica's own scrape: its id as /healthz names it, its backend, no NATS (and so no
+    // NATS counters).
+    let (_, h) = s.get("/healthz", &s.admin).await;
+    let backend = if common::server::is_pg(&s.db) {
+        "postgres"
+    } else {
+        "sqlite"
+    };
+    let info = format!(
+        "posetrack_replica_info{{replica={},backend=\"{backend}\",nats=\"false\"}} 1",
+        h["replica"]
+    );
+    assert!(text.lines().any(|l| l == info), "{info} in\n{text}");
+    assert!(!text.contains("posetrack_nats_"), "{text}");
     let op = s.token("operator", &[]).await;
     let r = s
         .http

@@ -383,6 +383,39 @@ async fn three_replicas_share_the_work_and_a_killed_one_loses_nothing() {
             }
         }
     }
+    // Each survivor's /metrics is its own: its replica id (as /healthz names it) and its NATS
+    // traffic. Each published at least its own gateway's n positions and received at least the
+    // other survivor's n, with nothing dropped on the way out.
+    for &s in &survivors {
+        let id = api.get(&addrs[s], "/healthz").await["replica"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let text = api
+            .c
+            .get(format!("http://{}/metrics", addrs[s]))
+            .bearer_auth(&api.token)
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        let info = format!(
+            "posetrack_replica_info{{replica=\"{id}\",backend=\"postgres\",nats=\"true\"}} 1"
+        );
+        assert!(text.lines().any(|l| l == info), "{info} in\n{text}");
+        let value = |name: &str| -> f64 {
+            text.lines()
+                .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+                .unwrap_or_else(|| panic!("{name} in\n{text}"))
+        };
+        assert!(value("posetrack_nats_published_total") >= n as f64);
+        assert!(value("posetrack_nats_received_total") >= n as f64);
+        assert_eq!(value("posetrack_nats_outbox_dropped_total"), 0.0);
+        assert_eq!(value("posetrack_nats_received_bad_total"), 0.0);
+        assert_eq!(value("posetrack_nats_connected"), 1.0);
+    }
     for &s in &survivors {
         replicas[s].child.start_kill().unwrap();
     }

@@ -150,6 +150,38 @@ pub fn proc_stats(pid: &str) -> Option<(u64, u64)> {
     Some((rss, ticks))
 }
 
+/// utime + stime in clock ticks of every process named one of `names` (`/proc/PID/comm`), by
+/// pid: the CPU of the services a run leans on (PostgreSQL's backends, `nats-server`).
+pub fn ticks_of_named(names: &[&str]) -> std::collections::BTreeMap<u32, u64> {
+    let mut out = std::collections::BTreeMap::new();
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return out;
+    };
+    for e in dir.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else {
+            continue;
+        };
+        let comm = std::fs::read_to_string(format!("/proc/{pid}/comm")).unwrap_or_default();
+        if names.contains(&comm.trim())
+            && let Some((_, t)) = proc_stats(&pid.to_string())
+        {
+            out.insert(pid, t);
+        }
+    }
+    out
+}
+
+/// Ticks spent between two [`ticks_of_named`] readings (a process new in the second counts
+/// whole; one gone by then counts nothing).
+pub fn ticks_between(
+    a: &std::collections::BTreeMap<u32, u64>,
+    b: &std::collections::BTreeMap<u32, u64>,
+) -> u64 {
+    b.iter()
+        .map(|(pid, t)| t.saturating_sub(a.get(pid).copied().unwrap_or(0)))
+        .sum()
+}
+
 /// (busy, total) jiffies of the whole machine (all CPUs), from /proc/stat.
 pub fn machine_cpu() -> Option<(u64, u64)> {
     let stat = std::fs::read_to_string("/proc/stat").ok()?;
@@ -273,11 +305,23 @@ pub fn server_binary() -> Result<PathBuf, String> {
 
 /// Starts `posetrack serve` and waits (at most 120 s) for its "listening" line.
 pub fn start_server(bin: &Path, db: &Path, bind: &str, log: &Path) -> Result<ServerProc, String> {
+    start_server_with(bin, db.as_os_str(), bind, log, &[])
+}
+
+/// [`start_server`] on any `--db` (a file or a URL) with more arguments (`--nats URL`).
+pub fn start_server_with(
+    bin: &Path,
+    db: &std::ffi::OsStr,
+    bind: &str,
+    log: &Path,
+    extra: &[String],
+) -> Result<ServerProc, String> {
     let mut cmd = Command::new(bin);
     cmd.arg("serve")
         .arg("--db")
         .arg(db)
         .args(["--bind", bind])
+        .args(extra)
         .env(
             "POSETRACK_STATIC",
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),

@@ -281,6 +281,12 @@ async fn metrics(
         .metrics
         .writer_queue_depth
         .set(state.hub.writer_queue_depth() as i64);
+    if let Some(bus) = &state.bus {
+        state
+            .metrics
+            .nats_connected
+            .set(i64::from(bus.state() == "connected"));
+    }
     Ok((
         [(
             axum::http::header::CONTENT_TYPE,
@@ -412,13 +418,19 @@ impl Server {
             .iter()
             .map(|(r, v)| Position::from_row(r, *v))
             .collect();
-        let metrics = Arc::new(Metrics::new());
+        let replica_id = crate::service::new_replica_id();
+        let metrics = Arc::new(Metrics::new(crate::service::metrics::ReplicaLabels {
+            replica: replica_id.clone(),
+            backend: store.backend().to_string(),
+            nats: cfg.nats.is_some(),
+        }));
         let writer_store = store.dedicated_writer().await?;
         let (hub, writer) = LiveHub::start(writer_store, latest, metrics.clone());
         let (jobs_q, rx) = jobs::Jobs::new(metrics.jobs_queued.clone());
         let (stop, stop_rx) = tokio::sync::watch::channel(false);
         let mut app_state =
             AppState::new(store.clone(), hub.clone(), jobs_q, stop_rx.clone(), metrics);
+        app_state.replica_id = replica_id;
         app_state.metrics_token = cfg.metrics_token.as_deref().map(crate::service::token_hash);
         app_state.shed_after_s = cfg.shed_after_ms as f64 / 1000.0;
         if let Some(url) = &cfg.nats {
@@ -430,6 +442,7 @@ impl Server {
                 app_state.replica_id.clone(),
                 hub.clone(),
                 outbox,
+                app_state.metrics.clone(),
             )
             .await?;
             app_state.bus = Some(bus);

@@ -8,6 +8,7 @@
 //! replica at a time, so each subject's positions arrive in seq order.
 
 use super::live::{LiveHub, Outbound, Position};
+use super::metrics::Metrics;
 use futures_util::StreamExt;
 use std::sync::Arc;
 use tokio::sync::mpsc;
@@ -56,6 +57,7 @@ impl Bus {
         replica: String,
         hub: Arc<LiveHub>,
         outbox: mpsc::Receiver<Outbound>,
+        metrics: Arc<Metrics>,
     ) -> Result<Arc<Bus>, BusError> {
         let client = async_nats::ConnectOptions::new()
             .name(format!("posetrack {replica}"))
@@ -68,8 +70,13 @@ impl Bus {
             })?;
         let positions = client.subscribe(format!("{POSITIONS}.>")).await?;
         let control = client.subscribe(CONTROL.to_string()).await?;
-        tokio::spawn(forward(client.clone(), replica.clone(), outbox));
-        tokio::spawn(receive(replica, hub, positions, control));
+        tokio::spawn(forward(
+            client.clone(),
+            replica.clone(),
+            outbox,
+            metrics.clone(),
+        ));
+        tokio::spawn(receive(replica, hub, positions, control, metrics));
         Ok(Arc::new(Bus { client }))
     }
 
@@ -94,6 +101,7 @@ async fn forward(
     client: async_nats::Client,
     replica: String,
     mut outbox: mpsc::Receiver<Outbound>,
+    metrics: Arc<Metrics>,
 ) {
     while let Some(m) = outbox.recv().await {
         let (subject, body) = match &m {
@@ -104,11 +112,18 @@ async fn forward(
             Outbound::Control(c) => (CONTROL.to_string(), serde_json::to_vec(c)),
         };
         let Ok(body) = body else { continue };
-        if let Err(e) = client
+        let position = matches!(m, Outbound::Position(_));
+        let sent = client
             .publish_with_headers(subject, headers(&replica), body.into())
-            .await
-        {
+            .await;
+        if let Err(e) = &sent {
             tracing::warn!(error = %e, "publishing to NATS failed");
+        }
+        if position {
+            match sent {
+                Ok(()) => metrics.nats_published.inc(),
+                Err(_) => metrics.nats_publish_failed.inc(),
+            };
         }
     }
 }
@@ -119,6 +134,7 @@ async fn receive(
     hub: Arc<LiveHub>,
     mut positions: async_nats::Subscriber,
     mut control: async_nats::Subscriber,
+    metrics: Arc<Metrics>,
 ) {
     let own = |m: &async_nats::Message| {
         m.headers
@@ -134,8 +150,14 @@ async fn receive(
                     continue;
                 }
                 match serde_json::from_slice::<Position>(&m.payload) {
-                    Ok(p) => hub.publish_remote(p),
-                    Err(e) => tracing::warn!(subject = %m.subject, error = %e, "a position from NATS does not parse"),
+                    Ok(p) => {
+                        metrics.nats_received.inc();
+                        hub.publish_remote(p);
+                    }
+                    Err(e) => {
+                        metrics.nats_received_bad.inc();
+                        tracing::warn!(subject = %m.subject, error = %e, "a position from NATS does not parse");
+                    }
                 }
             }
             m = control.next() => {

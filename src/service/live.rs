@@ -220,8 +220,8 @@ pub struct LiveHub {
     live: broadcast::Sender<Arc<Position>>,
     /// To the other replicas, when there are any (`--nats`).
     outbox: std::sync::OnceLock<mpsc::Sender<Outbound>>,
-    /// Positions the outbox could not take (NATS behind).
-    outbox_dropped: std::sync::atomic::AtomicU64,
+    /// Positions the outbox could not take (NATS behind): `posetrack_nats_outbox_dropped`.
+    outbox_dropped: prometheus_client::metrics::counter::Counter,
     latest: RwLock<HashMap<i64, Position>>,
     streams: Mutex<HashMap<String, Arc<Mutex<StreamCore>>>>,
     writer: mpsc::Sender<WriterMsg>,
@@ -267,6 +267,7 @@ impl LiveHub {
         // The returned handle (a blocking task joining it) ends when the writer does.
         let wake = Arc::new(tokio::sync::Notify::new());
         let writer_wake = wake.clone();
+        let outbox_dropped = metrics.nats_outbox_dropped.clone();
         let run = move || match tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
@@ -293,7 +294,7 @@ impl LiveHub {
         let hub = LiveHub {
             live,
             outbox: std::sync::OnceLock::new(),
-            outbox_dropped: Default::default(),
+            outbox_dropped,
             latest: RwLock::new(latest.into_iter().map(|p| (p.subject_id, p)).collect()),
             streams: Mutex::new(HashMap::new()),
             writer,
@@ -403,7 +404,7 @@ impl LiveHub {
             if let Some(o) = outbox
                 && o.try_send(Outbound::Position(p.clone())).is_err()
             {
-                self.outbox_dropped.fetch_add(1, Ordering::Relaxed);
+                self.outbox_dropped.inc();
             }
             if self.live.receiver_count() > 0 {
                 let _ = self.live.send(p);
@@ -420,7 +421,7 @@ impl LiveHub {
 
     /// Positions the outbox could not take since start.
     pub fn outbox_dropped(&self) -> u64 {
-        self.outbox_dropped.load(Ordering::Relaxed)
+        self.outbox_dropped.get()
     }
 
     /// A position another replica published: into the latest view and to this replica's

@@ -6,6 +6,7 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::metrics::info::Info;
 use prometheus_client::registry::Registry;
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -27,6 +28,18 @@ pub struct ShedLabels {
 pub struct JobLabels {
     /// `done` or `failed`.
     pub status: String,
+}
+
+/// Which replica this is (`posetrack_replica_info`): every replica's `/metrics` is its own
+/// process's, and these labels tell the scrapes of replicas behind one address apart.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ReplicaLabels {
+    /// The replica id (`host-pid-random`), as `/healthz` and the job leases name it.
+    pub replica: String,
+    /// `sqlite` or `postgres`.
+    pub backend: String,
+    /// `true` when the replica was started with `--nats`.
+    pub nats: bool,
 }
 
 type HistogramFamily<L> = Family<L, Histogram, fn() -> Histogram>;
@@ -60,17 +73,38 @@ pub struct Metrics {
     pub job_duration: HistogramFamily<JobLabels>,
     pub http_requests: Family<HttpLabels, Counter>,
     pub http_duration: HistogramFamily<HttpLabels>,
+    /// Positions this replica published to NATS, and those it could not (a failed publish).
+    pub nats_published: Counter,
+    pub nats_publish_failed: Counter,
+    /// Positions the NATS outbox could not take (the connection behind by a full outbox).
+    pub nats_outbox_dropped: Counter,
+    /// Positions received from the other replicas, and those that did not parse.
+    pub nats_received: Counter,
+    pub nats_received_bad: Counter,
+    /// 1 while the NATS connection is up (set at each scrape; absent without `--nats`).
+    pub nats_connected: Gauge,
 }
 
 impl Default for Metrics {
+    /// A lone replica's metrics (tests of the parts).
     fn default() -> Self {
-        Metrics::new()
+        Metrics::new(ReplicaLabels {
+            replica: "local".into(),
+            backend: "sqlite".into(),
+            nats: false,
+        })
     }
 }
 
 impl Metrics {
-    pub fn new() -> Metrics {
+    pub fn new(replica: ReplicaLabels) -> Metrics {
         let mut r = Registry::with_prefix("posetrack");
+        let nats = replica.nats;
+        r.register(
+            "replica",
+            "This replica: its id, storage backend and whether it has NATS",
+            Info::new(replica),
+        );
         let m = Metrics {
             streams_open: Gauge::default(),
             operators_connected: Gauge::default(),
@@ -86,6 +120,12 @@ impl Metrics {
             job_duration: Family::new_with_constructor(job_histogram),
             http_requests: Family::default(),
             http_duration: Family::new_with_constructor(latency_histogram),
+            nats_published: Counter::default(),
+            nats_publish_failed: Counter::default(),
+            nats_outbox_dropped: Counter::default(),
+            nats_received: Counter::default(),
+            nats_received_bad: Counter::default(),
+            nats_connected: Gauge::default(),
             registry: Registry::default(),
         };
         r.register(
@@ -154,6 +194,38 @@ impl Metrics {
             "HTTP request durations by method, route and status",
             m.http_duration.clone(),
         );
+        if nats {
+            r.register(
+                "nats_published",
+                "Positions published to the other replicas over NATS",
+                m.nats_published.clone(),
+            );
+            r.register(
+                "nats_publish_failed",
+                "Positions whose NATS publish failed",
+                m.nats_publish_failed.clone(),
+            );
+            r.register(
+                "nats_outbox_dropped",
+                "Positions not sent to the other replicas because the NATS outbox was full",
+                m.nats_outbox_dropped.clone(),
+            );
+            r.register(
+                "nats_received",
+                "Positions received from the other replicas",
+                m.nats_received.clone(),
+            );
+            r.register(
+                "nats_received_bad",
+                "Messages from the other replicas that did not parse",
+                m.nats_received_bad.clone(),
+            );
+            r.register(
+                "nats_connected",
+                "1 while the NATS connection is up",
+                m.nats_connected.clone(),
+            );
+        }
         Metrics { registry: r, ..m }
     }
 
