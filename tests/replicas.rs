@@ -416,7 +416,29 @@ async fn three_replicas_share_the_work_and_a_killed_one_loses_nothing() {
         assert_eq!(value("posetrack_nats_received_bad_total"), 0.0);
         assert_eq!(value("posetrack_nats_connected"), 1.0);
     }
+    // The survivors stop on SIGTERM, and their writers end with the hub (a bus task holding the
+    // hub once kept the writer alive until a 5 s timeout).
     for &s in &survivors {
-        replicas[s].child.start_kill().unwrap();
+        let pid = replicas[s].child.id().unwrap().to_string();
+        assert!(
+            std::process::Command::new("kill")
+                .args(["-TERM", &pid])
+                .status()
+                .unwrap()
+                .success()
+        );
+    }
+    for &s in &survivors {
+        let status = tokio::time::timeout(Duration::from_secs(30), replicas[s].child.wait())
+            .await
+            .expect("exits after SIGTERM")
+            .unwrap();
+        assert!(status.success(), "{status:?}");
+        let mut log = String::new();
+        tokio::io::AsyncReadExt::read_to_string(&mut stderrs[s], &mut log)
+            .await
+            .unwrap();
+        assert!(log.contains("posetrack stopped"), "{log}");
+        assert!(!log.contains("did not end"), "{log}");
     }
 }

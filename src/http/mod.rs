@@ -503,9 +503,17 @@ impl Server {
         self.state.hub.flush().await;
         let Server { state, writer, .. } = self;
         let store = state.store.clone();
+        if let Some(bus) = &state.bus {
+            bus.stop();
+        }
         drop(state);
         // The writer ends when the hub's last sender is gone; do not wait on open sockets.
-        let _ = tokio::time::timeout(std::time::Duration::from_secs(5), writer).await;
+        if tokio::time::timeout(std::time::Duration::from_secs(5), writer)
+            .await
+            .is_err()
+        {
+            tracing::warn!("the estimate writer did not end within 5 s of the stop");
+        }
         store.close().await;
         tracing::info!("posetrack stopped");
     }

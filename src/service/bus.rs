@@ -46,6 +46,10 @@ pub enum BusError {
 /// A replica's connection to the others.
 pub struct Bus {
     client: async_nats::Client,
+    /// The task feeding the other replicas' positions to the hub. It holds the hub, whose
+    /// writer ends only when the last holder is gone, so a stopping server ends it first
+    /// ([`Bus::stop`]).
+    receiver: tokio::task::AbortHandle,
 }
 
 impl Bus {
@@ -76,8 +80,17 @@ impl Bus {
             outbox,
             metrics.clone(),
         ));
-        tokio::spawn(receive(replica, hub, positions, control, metrics));
-        Ok(Arc::new(Bus { client }))
+        let receiver = tokio::spawn(receive(replica, hub, positions, control, metrics));
+        Ok(Arc::new(Bus {
+            client,
+            receiver: receiver.abort_handle(),
+        }))
+    }
+
+    /// Stops taking the other replicas' positions (the server is stopping). What this replica
+    /// still publishes goes out: the forwarding task ends when the hub's outbox closes.
+    pub fn stop(&self) {
+        self.receiver.abort();
     }
 
     /// `connected`, `pending` (connecting) or `disconnected`.
