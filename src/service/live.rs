@@ -436,6 +436,25 @@ impl LiveHub {
         }
     }
 
+    /// [`LiveHub::publish_remote`] of a batch (one subject's positions in seq order), taking
+    /// the latest view's lock once.
+    pub fn publish_remote_all(&self, ps: Vec<Position>) {
+        {
+            let mut latest = self.latest.write().expect("latest lock");
+            // The last of each run of one subject is its latest.
+            for (i, p) in ps.iter().enumerate() {
+                if ps.get(i + 1).is_none_or(|n| n.subject_id != p.subject_id) {
+                    latest.insert(p.subject_id, p.clone());
+                }
+            }
+        }
+        if self.live.receiver_count() > 0 {
+            for p in ps {
+                let _ = self.live.send(Arc::new(p));
+            }
+        }
+    }
+
     /// Waits until every estimate published before this call is stored.
     /// Gives up after [`FLUSH_WAIT`] (the database failing), logging it.
     pub async fn flush(&self) {
