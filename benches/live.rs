@@ -1043,21 +1043,19 @@ impl DbTarget {
         }
     }
 
-    fn remove(&self) -> impl std::future::Future<Output = ()> + '_ {
-        async move {
-            match self {
-                DbTarget::Sqlite { dir, .. } => {
-                    let _ = std::fs::remove_dir_all(dir);
-                }
-                DbTarget::Pg { server, name } => {
-                    if let Err(e) = pg_admin(
-                        server,
-                        &format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"),
-                    )
-                    .await
-                    {
-                        println!("could not drop {name}: {e}");
-                    }
+    async fn remove(&self) {
+        match self {
+            DbTarget::Sqlite { dir, .. } => {
+                let _ = std::fs::remove_dir_all(dir);
+            }
+            DbTarget::Pg { server, name } => {
+                if let Err(e) = pg_admin(
+                    server,
+                    &format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"),
+                )
+                .await
+                {
+                    println!("could not drop {name}: {e}");
                 }
             }
         }

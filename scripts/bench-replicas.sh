@@ -17,11 +17,15 @@ bench() { # name, then bench options
     --duration-s "$dur" --warmup-s 10 --rounds 1 --target posetrack \
     --out "target/live/replicas-$label-$name.json" "$@"
 }
-bench sqlite
-bench pg-x1 --pg "$pg"
-bench pg-nats-x1 --pg "$pg" --nats "$nats"
-bench pg-nats-x2 --pg "$pg" --nats "$nats" --replicas 2
-bench pg-nats-x3 --pg "$pg" --nats "$nats" --replicas 3
+runs="${RUNS:-sqlite pg-x1 pg-nats-x1 pg-nats-x2 pg-nats-x3}"   # RUNS="pg-nats-x2" for one
+for r in $runs; do
+  case "$r" in
+    sqlite) bench sqlite ;;
+    pg-x1) bench pg-x1 --pg "$pg" ;;
+    pg-nats-x*) bench "$r" --pg "$pg" --nats "$nats" --replicas "${r#pg-nats-x}" ;;
+    *) echo "unknown run $r" >&2; exit 2 ;;
+  esac
+done
 python3 - "$label" <<'PY'
 import json, sys
 label = sys.argv[1]

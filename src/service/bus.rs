@@ -50,6 +50,15 @@ pub enum BusError {
 /// sends each as it comes.
 pub const FORWARD_BATCH: usize = 4096;
 
+/// Nice value of the bus thread: below the gateways' connections (0) and the estimate writer
+/// ([`super::live::WRITER_NICE`], 5). When the cores are saturated, answering gateways comes
+/// first, storing what was answered second, and copying positions to other replicas' operators
+/// last: the outbox then overflows (counted, as a slow operator skips ahead) instead of the
+/// gateways' answers waiting. At nice 10 a thread weighs 110 against 1024. Measured in
+/// BENCHMARKS.md ("Replicas"): at normal priority the bus thread's work raised the gateways'
+/// p99 several times over on a saturated machine.
+pub const BUS_NICE: i32 = 10;
+
 /// What goes over NATS on `posetrack.pos.<subject id>`: a JSON array of that subject's
 /// positions in seq order. A lone JSON object (what replicas before batching sent) is read too,
 /// so replicas of both versions can run side by side during an upgrade.
@@ -87,6 +96,7 @@ impl Bus {
         let (tx, rx) = tokio::sync::oneshot::channel();
         let url = url.to_string();
         let run = move || {
+            super::live::lower_own_priority(BUS_NICE);
             let rt = match tokio::runtime::Builder::new_current_thread()
                 .enable_all()
                 .build()
@@ -106,8 +116,7 @@ impl Bus {
                             outbox,
                             metrics.clone(),
                         ));
-                        let recv =
-                            tokio::spawn(receive(replica, hub, positions, control, metrics));
+                        let recv = tokio::spawn(receive(replica, hub, positions, control, metrics));
                         if tx.send(Ok((client, recv.abort_handle()))).is_err() {
                             recv.abort();
                         }
@@ -158,8 +167,11 @@ async fn connect(
     ),
     BusError,
 > {
+    // no_echo: the server does not send a replica its own messages back (it would parse each
+    // header and drop it; the header check stays for a server that echoes anyway).
     let client = async_nats::ConnectOptions::new()
         .name(format!("posetrack {replica}"))
+        .no_echo()
         .retry_on_initial_connect()
         .connect(url)
         .await

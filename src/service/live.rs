@@ -549,15 +549,29 @@ fn lower_priority(nice: i32) {
             }
         }
         for tid in tids {
-            // SAFETY: setpriority only reads its integer arguments.
-            let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, nice) };
-            if r != 0 {
-                tracing::warn!(tid, nice, error = %std::io::Error::last_os_error(), "could not lower the writer's priority");
-            }
+            set_nice(tid, nice);
         }
     }
     #[cfg(not(target_os = "linux"))]
     let _ = nice;
+}
+
+/// Lowers the calling thread to `nice` (Linux; elsewhere nothing). Failures are logged.
+pub(crate) fn lower_own_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid has no arguments and cannot fail.
+    set_nice(unsafe { libc::gettid() } as u32, nice);
+    #[cfg(not(target_os = "linux"))]
+    let _ = nice;
+}
+
+#[cfg(target_os = "linux")]
+fn set_nice(tid: u32, nice: i32) {
+    // SAFETY: setpriority only reads its integer arguments.
+    let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, nice) };
+    if r != 0 {
+        tracing::warn!(tid, nice, error = %std::io::Error::last_os_error(), "could not lower a thread's priority");
+    }
 }
 
 /// Estimates received but not yet stored, per stream.
