@@ -6,6 +6,7 @@ mod calibrate;
 mod demo;
 mod eval;
 mod import;
+mod posture;
 mod serve;
 mod track;
 mod train;
@@ -49,6 +50,9 @@ pub enum Command {
     /// A foot unit's trajectory from its raw gyroscope and accelerometer (zero-velocity-aided
     /// inertial navigation): distance walked, final displacement, stance.
     Zupt(zupt::ZuptArgs),
+    /// The posture classifier (standing, walking, running, crouching, crawling, lying) on
+    /// labelled intervals of the real recordings: its confusion matrix.
+    Posture(posture::PostureArgs),
 }
 
 /// Runs the command line with the process arguments.
@@ -65,6 +69,7 @@ pub fn main() -> ExitCode {
         Command::Openapi => serve::openapi(),
         Command::Demo(a) => demo::run(a),
         Command::Zupt(a) => zupt::run(a),
+        Command::Posture(a) => posture::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

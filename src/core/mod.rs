@@ -19,6 +19,7 @@ pub mod metrics;
 pub mod model;
 pub mod nn;
 pub mod pca;
+pub mod posture;
 pub mod rng;
 pub mod sensors;
 pub mod session;
