@@ -6,6 +6,7 @@
 //! real devices' own clocks onto one grid.
 
 pub mod ahrs;
+pub mod alerts;
 pub mod baseline;
 pub mod calibration;
 pub mod contact;
