@@ -469,11 +469,15 @@ mod tests {
 
     #[test]
     fn bad_configurations_name_the_field() {
-        let mut c = AlertConfig::default();
-        c.motion_m = f64::NAN;
+        let c = AlertConfig {
+            motion_m: f64::NAN,
+            ..AlertConfig::default()
+        };
         assert!(c.validate().unwrap_err().starts_with("motion_m"));
-        let mut c = AlertConfig::default();
-        c.motionless_alarm_s = 20.0;
+        let c = AlertConfig {
+            motionless_alarm_s: 20.0,
+            ..AlertConfig::default()
+        };
         assert!(c.validate().unwrap_err().starts_with("motionless_alarm_s"));
         assert!(AlertConfig::default().validate().is_ok());
     }
