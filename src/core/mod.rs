@@ -27,4 +27,5 @@ pub mod session;
 pub mod skeleton;
 pub mod sync;
 pub mod tracker;
+pub mod zones;
 pub mod zupt;
