@@ -247,10 +247,9 @@ pub struct PostureState {
 /// One stream's classifier: the window of thigh angles, the held state and its history.
 #[derive(Clone, Debug, Default)]
 pub struct PostureTracker {
-    /// (t, thigh pitch left, right) over the last [`WINDOW_S`].
-    window: VecDeque<(f64, [f64; 2])>,
-    /// The more-inclined shin's angle of each sample in the window.
-    shins: VecDeque<f64>,
+    /// (t, thigh pitch left and right, the more-inclined shin's angle) over the last
+    /// [`WINDOW_S`].
+    window: VecDeque<(f64, [f64; 2], f64)>,
     state: Option<PostureState>,
     /// A different class seen since this time (the candidate), not yet held [`HOLD_S`].
     candidate: Option<(Posture, f64)>,
@@ -268,12 +267,12 @@ impl PostureTracker {
         let mut sum = 0.0;
         let mut n = 0usize;
         let mut j = 0usize;
-        for (i, (t1, b)) in self.window.iter().enumerate() {
+        for (i, (t1, b, _)) in self.window.iter().enumerate() {
             // Advance j to the newest sample at least the lag older than i.
             while j + 1 < i && t1 - self.window[j + 1].0 >= RATE_LAG_S {
                 j += 1;
             }
-            let (t0, a) = self.window[j];
+            let (t0, a, _) = self.window[j];
             let dt = t1 - t0;
             if j >= i || dt < RATE_LAG_S {
                 continue;
@@ -290,17 +289,24 @@ impl PostureTracker {
     /// Feeds one sample (stream time `t`, strictly increasing) and returns the state. The first
     /// sample's class holds at once; a change holds once it lasted [`HOLD_S`].
     pub fn push(&mut self, t: f64, a: &Angles) -> PostureState {
-        self.window.push_back((t, a.thigh_pitch));
-        self.shins.push_back(a.shin[0].max(a.shin[1]));
-        while self.window.front().is_some_and(|(t0, _)| t - t0 > WINDOW_S) {
+        self.window
+            .push_back((t, a.thigh_pitch, a.shin[0].max(a.shin[1])));
+        while self
+            .window
+            .front()
+            .is_some_and(|(t0, ..)| t - t0 > WINDOW_S)
+        {
             self.window.pop_front();
-            self.shins.pop_front();
         }
         let (stat, c_static) = static_class(a);
         let (posture, confidence) = match stat {
             Some(p) => (p, c_static),
             None => {
-                let min_shin = self.shins.iter().copied().fold(f64::INFINITY, f64::min);
+                let min_shin = self
+                    .window
+                    .iter()
+                    .map(|w| w.2)
+                    .fold(f64::INFINITY, f64::min);
                 let (p, c) = motion_class(self.rms_rate(), min_shin);
                 (p, c.min(c_static))
             }

@@ -419,21 +419,10 @@ impl LiveHub {
         self.outbox.set(tx).ok().map(|_| rx)
     }
 
-    /// Positions the outbox could not take since start.
-    pub fn outbox_dropped(&self) -> u64 {
-        self.outbox_dropped.get()
-    }
-
     /// A position another replica published: into the latest view and to this replica's
     /// operators (never back to the others).
     pub fn publish_remote(&self, p: Position) {
-        self.latest
-            .write()
-            .expect("latest lock")
-            .insert(p.subject_id, p.clone());
-        if self.live.receiver_count() > 0 {
-            let _ = self.live.send(Arc::new(p));
-        }
+        self.publish_remote_all(vec![p]);
     }
 
     /// [`LiveHub::publish_remote`] of a batch (one subject's positions in seq order), taking
