@@ -162,7 +162,16 @@ async fn three_replicas_share_the_work_and_a_killed_one_loses_nothing() {
     assert!(replicas[1].token.is_none() && replicas[2].token.is_none());
     let addrs: Vec<String> = replicas.iter().map(|r| r.addr.clone()).collect();
     for a in &addrs {
-        let h = api.get(a, "/healthz").await;
+        // A replica serves at once and connects to NATS in the background (`pending` and
+        // `degraded` until then): wait for it, as a load balancer's readiness check would.
+        let mut h = api.get(a, "/healthz").await;
+        for _ in 0..100 {
+            if h["nats"] == json!("connected") {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            h = api.get(a, "/healthz").await;
+        }
         assert_eq!(h["database"], json!("postgres"), "{h}");
         assert_eq!(h["nats"], json!("connected"), "{h}");
         assert_eq!(h["status"], json!("ok"), "{h}");

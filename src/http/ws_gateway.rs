@@ -164,6 +164,7 @@ async fn connection(state: Arc<AppState>, info: TokenInfo, mut socket: WebSocket
     tracing::info!(stream = %id, protocol = stream.protocol, "gateway stream open");
     state.metrics.streams_open.inc();
     serve_stream(&state, &stream, &mut socket).await;
+    stream.detach();
     state.metrics.streams_open.dec();
 }
 

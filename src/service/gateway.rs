@@ -737,6 +737,15 @@ impl Attached {
             .load(Ordering::Acquire)
     }
 
+    /// The connection went away: the stream stays in memory for a resume, attached to no
+    /// connection (unless a newer connection already took it over).
+    pub fn detach(&self) {
+        let mut core = self.stream.lock().expect("stream lock");
+        if core.owner == self.generation {
+            core.owner = super::live::DETACHED;
+        }
+    }
+
     /// The stream's id.
     pub fn id(&self) -> String {
         self.stream.lock().expect("stream lock").id.to_string()

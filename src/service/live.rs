@@ -113,7 +113,8 @@ impl Position {
 
 /// One stream's tracker and counters. A gateway connection owns it while attached; `owner` is
 /// the connection's generation, so a reconnecting gateway takes a stream over and the stale
-/// connection notices.
+/// connection notices. [`DETACHED`] while no connection has it (the gateway went away and may
+/// resume, here or on another replica).
 pub struct StreamCore {
     pub id: Arc<str>,
     /// The stream's integer key in storage.
@@ -136,6 +137,9 @@ pub struct StreamCore {
     /// Protocol 2's state (device map, alignment, AHRS, calibration); `None` for protocol 1.
     pub v2: Option<Box<super::gateway_v2::V2Stream>>,
 }
+
+/// [`StreamCore::owner`] of a stream no connection is attached to (generations start at 1).
+pub const DETACHED: u64 = 0;
 
 /// Gateway clock drift the lateness reference follows: 1,000 ppm, ten times a typical crystal's
 /// tolerance, so a real backlog (seconds within seconds) is never mistaken for drift.
@@ -427,7 +431,17 @@ impl LiveHub {
 
     /// [`LiveHub::publish_remote`] of a batch (one subject's positions in seq order), taking
     /// the latest view's lock once.
-    pub fn publish_remote_all(&self, ps: Vec<Position>) {
+    ///
+    /// A position of a stream a gateway is attached to *here* is dropped: this replica feeds
+    /// that stream now, so another replica's copy is stale. That happens at a handover, when
+    /// the dead replica's last publications reach this replica's bus (a thread of lower
+    /// priority) after the resumed stream's first local positions: delivered, they would show
+    /// the operators the stream going back and forth.
+    pub fn publish_remote_all(&self, mut ps: Vec<Position>) {
+        self.drop_fed_here(&mut ps);
+        if ps.is_empty() {
+            return;
+        }
         {
             let mut latest = self.latest.write().expect("latest lock");
             // The last of each run of one subject is its latest.
@@ -442,6 +456,19 @@ impl LiveHub {
                 let _ = self.live.send(Arc::new(p));
             }
         }
+    }
+
+    /// Removes the positions of streams attached to a connection of this replica.
+    fn drop_fed_here(&self, ps: &mut Vec<Position>) {
+        let streams = self.streams.lock().expect("streams lock");
+        if streams.is_empty() {
+            return;
+        }
+        retain_not_fed(ps, |id| {
+            streams
+                .get(id)
+                .is_some_and(|s| s.lock().map(|c| c.owner != DETACHED).unwrap_or(false))
+        });
     }
 
     /// Waits until every estimate published before this call is stored.
@@ -508,6 +535,22 @@ impl LiveHub {
     pub fn subscribe(&self) -> broadcast::Receiver<Arc<Position>> {
         self.live.subscribe()
     }
+}
+
+/// Keeps the positions whose stream `fed` says is not fed here. A batch is one subject's run of
+/// positions, so each stream is looked up once per run.
+fn retain_not_fed(ps: &mut Vec<Position>, fed: impl Fn(&str) -> bool) {
+    let mut last: Option<(Arc<str>, bool)> = None;
+    ps.retain(|p| {
+        if let Some((id, f)) = &last
+            && *id == p.stream_id
+        {
+            return !*f;
+        }
+        let f = fed(&p.stream_id);
+        last = Some((p.stream_id.clone(), f));
+        !f
+    });
 }
 
 /// Nice value of the writer's two threads (its own and its SQLite connection's). Storing is
@@ -705,4 +748,53 @@ fn add(pending: &mut HashMap<i64, Pending>, u: Unit) -> usize {
     p.last_seq = u.first_seq + n as i64 - 1;
     p.state = u.state;
     n
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn position(stream: &str, seq: i64) -> Position {
+        Position {
+            subject_id: 1,
+            stream_id: Arc::from(stream),
+            seq,
+            model_version: 1,
+            t: seq as f64 / 100.0,
+            x: 0.0,
+            y: 0.0,
+            z: 1.0,
+            heading: 0.0,
+            cluster: None,
+            gap: false,
+            sigma_m: 0.0,
+            cov: [0.0; 3],
+            novelty: 0.0,
+            novel: false,
+        }
+    }
+
+    #[test]
+    fn remote_positions_of_a_stream_fed_here_are_dropped() {
+        // Runs of a fed stream "a" around a stream "b" fed elsewhere.
+        let mut ps = vec![
+            position("a", 7),
+            position("a", 8),
+            position("b", 3),
+            position("a", 9),
+            position("b", 4),
+        ];
+        let looked_up = std::cell::Cell::new(0);
+        retain_not_fed(&mut ps, |id| {
+            looked_up.set(looked_up.get() + 1);
+            id == "a"
+        });
+        let kept: Vec<(String, i64)> = ps
+            .iter()
+            .map(|p| (p.stream_id.to_string(), p.seq))
+            .collect();
+        assert_eq!(kept, [("b".to_string(), 3), ("b".to_string(), 4)]);
+        // One lookup per run: a, b, a, b.
+        assert_eq!(looked_up.get(), 4);
+    }
 }
