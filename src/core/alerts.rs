@@ -170,6 +170,12 @@ impl AlertDetector {
         }
     }
 
+    /// Takes `k` as active without raising it (a resumed stream whose alert is still open in
+    /// storage): it is cleared when its condition ends, as if this detector had raised it.
+    pub fn assume_active(&mut self, k: AlertKind) {
+        self.active[index(k)] = true;
+    }
+
     /// The alerts active now.
     pub fn active(&self) -> impl Iterator<Item = AlertKind> + '_ {
         AlertKind::ALL
@@ -465,6 +471,30 @@ mod tests {
         }));
         // Never upright: no fall.
         assert_eq!(at(AlertKind::Fall), None);
+    }
+
+    /// A resumed stream's open alert, assumed active, is cleared by the first sample that ends
+    /// its condition and never raised again.
+    #[test]
+    fn an_assumed_alert_is_cleared_not_raised() {
+        let mut d = AlertDetector::new(AlertConfig::default());
+        d.assume_active(AlertKind::MotionlessAlarm);
+        d.assume_active(AlertKind::Fall);
+        let a = angles(0.0, 0.0);
+        let ev = d.push(5.0, [0.0; 3], &a, &state(Posture::Standing, 0.0), false);
+        assert!(ev.contains(&AlertEvent::Cleared {
+            kind: AlertKind::MotionlessAlarm,
+            t: 5.0
+        }));
+        assert!(ev.contains(&AlertEvent::Cleared {
+            kind: AlertKind::Fall,
+            t: 5.0
+        }));
+        assert!(
+            ev.iter().all(|e| matches!(e, AlertEvent::Cleared { .. })),
+            "{ev:?}"
+        );
+        assert_eq!(d.active().count(), 0);
     }
 
     #[test]

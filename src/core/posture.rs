@@ -154,16 +154,7 @@ pub fn angles(
 ) -> Angles {
     let up = pelvis * Vector3::z();
     let front = pelvis * Vector3::x();
-    // The heading's forward direction on the horizontal plane: the pelvis's front, or (lying,
-    // when that is near vertical) its up axis projected.
-    let f = Vector3::new(front.x, front.y, 0.0);
-    let fwd = if f.norm() > 0.2 {
-        f.normalize()
-    } else {
-        Vector3::new(up.x, up.y, 0.0)
-            .try_normalize(1e-9)
-            .unwrap_or(Vector3::x())
-    };
+    let fwd = forward(pelvis);
     let pitch = |q: &UnitQuaternion<f64>| {
         let d = q * -Vector3::z();
         // Forward swing positive: the thigh's forward component against its downward one.
@@ -176,6 +167,62 @@ pub fn angles(
         shin: [shins[0], shins[1]].map(|q| from_vertical(q * -Vector3::z(), true)),
         thigh_pitch: [pitch(thighs[0]), pitch(thighs[1])],
     }
+}
+
+/// The directions of the body's segments for a stick figure, unit vectors in the body's heading
+/// frame: x forward (the pelvis's heading, as [`angles`] finds it), y to the left, z up. `trunk`
+/// is the pelvis's up axis (hip to neck); `thighs` and `shins` point down the legs (left,
+/// right). Drawn front-on (y, z) and from the side (x, z).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Figure {
+    pub trunk: [f64; 3],
+    pub thighs: [[f64; 3]; 2],
+    pub shins: [[f64; 3]; 2],
+}
+
+/// The heading's forward direction on the horizontal plane: the pelvis's front, or (lying,
+/// when that is near vertical) its up axis projected.
+fn forward(pelvis: &UnitQuaternion<f64>) -> Vector3<f64> {
+    let up = pelvis * Vector3::z();
+    let front = pelvis * Vector3::x();
+    let f = Vector3::new(front.x, front.y, 0.0);
+    if f.norm() > 0.2 {
+        f.normalize()
+    } else {
+        Vector3::new(up.x, up.y, 0.0)
+            .try_normalize(1e-9)
+            .unwrap_or(Vector3::x())
+    }
+}
+
+/// The stick figure of one sample (orientations as for [`angles`]).
+pub fn figure(
+    pelvis: &UnitQuaternion<f64>,
+    thighs: [&UnitQuaternion<f64>; 2],
+    shins: [&UnitQuaternion<f64>; 2],
+) -> Figure {
+    let fwd = forward(pelvis);
+    let left = Vector3::z().cross(&fwd);
+    let local = |v: Vector3<f64>| [v.dot(&fwd), v.dot(&left), v.z];
+    let down = |q: &UnitQuaternion<f64>| local(q * -Vector3::z());
+    Figure {
+        trunk: local(pelvis * Vector3::z()),
+        thighs: [down(thighs[0]), down(thighs[1])],
+        shins: [down(shins[0]), down(shins[1])],
+    }
+}
+
+/// [`figure`] of one frame's orientations (`legs` as for [`frame_angles`]).
+pub fn frame_figure(
+    orientations: &[Orientation],
+    devices: &[Device],
+    legs: &[usize; 7],
+) -> Option<Figure> {
+    let q = |k: usize| {
+        let d = legs[k];
+        orientations.get(d)?.to_quaternion(&devices.get(d)?.euler)
+    };
+    Some(figure(&q(0)?, [&q(1)?, &q(4)?], [&q(2)?, &q(5)?]))
 }
 
 /// How sure a rule is: 0.5 at its threshold, 1 once `x` is `scale` past it.
@@ -533,6 +580,32 @@ mod tests {
         assert!((a.thigh_pitch[0] - 30.0).abs() < 1e-9, "{a:?}");
         assert!((a.thigh_pitch[1] + 20.0).abs() < 1e-9, "{a:?}");
         assert!((a.thigh[0] - 30.0).abs() < 1e-9 && (a.thigh[1] - 20.0).abs() < 1e-9);
+    }
+
+    fn close3(a: [f64; 3], b: [f64; 3]) -> bool {
+        (0..3).all(|i| (a[i] - b[i]).abs() < 1e-9)
+    }
+
+    /// The figure's directions, derived by hand: upright with the left thigh swung 30 degrees
+    /// forward, its foot end goes forward by sin 30 = 0.5 and down by cos 30. Lying supine the
+    /// pelvis's front is vertical, so the heading is its up axis projected (towards the head):
+    /// the trunk is then +x and the legs -x.
+    #[test]
+    fn the_stick_figure_points_the_segments_in_the_heading_frame() {
+        let th = [rot(Vector3::y(), -30.0), id()];
+        let f = figure(&id(), [&th[0], &th[1]], [&id(), &id()]);
+        assert!(close3(f.trunk, [0.0, 0.0, 1.0]), "{f:?}");
+        assert!(close3(f.thighs[0], [0.5, 0.0, -(0.75f64).sqrt()]), "{f:?}");
+        assert!(close3(f.thighs[1], [0.0, 0.0, -1.0]) && close3(f.shins[0], [0.0, 0.0, -1.0]));
+        // A heading of 90 degrees (facing +Y) changes nothing in the body's frame.
+        let yaw = rot(Vector3::z(), 90.0);
+        let th = [yaw * th[0], yaw];
+        let g = figure(&yaw, [&th[0], &th[1]], [&yaw, &yaw]);
+        assert!(close3(g.thighs[0], f.thighs[0]), "{g:?}");
+        let supine = rot(Vector3::y(), -90.0);
+        let f = figure(&supine, [&supine, &supine], [&supine, &supine]);
+        assert!(close3(f.trunk, [1.0, 0.0, 0.0]), "{f:?}");
+        assert!(close3(f.thighs[0], [-1.0, 0.0, 0.0]) && close3(f.shins[1], [-1.0, 0.0, 0.0]));
     }
 
     #[test]

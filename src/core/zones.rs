@@ -211,6 +211,14 @@ impl ZoneTracker {
         ZoneTracker::default()
     }
 
+    /// Takes the stream as inside `zone` (a resumed stream whose zone alert is still open): it
+    /// is left when it is next seen outside.
+    pub fn assume_inside(&mut self, zone: i64) {
+        if !self.inside.contains(&zone) {
+            self.inside.push(zone);
+        }
+    }
+
     /// The zones the stream is in now.
     pub fn inside(&self) -> &[i64] {
         &self.inside

@@ -10,6 +10,7 @@ pub mod c3d;
 pub mod csv;
 pub mod import;
 pub mod json;
+pub mod plan;
 pub mod recording;
 pub mod track;
 pub mod trc;

@@ -4,7 +4,7 @@
 //! runs in one transaction, so a failed request leaves nothing half-written. Engine values are
 //! stored as their serde JSON forms. One module per aggregate, each with its `FromRow` records
 //! (the columns as stored, read by name) and its part of [`Store`]: `tokens`, `idempotency`,
-//! `subjects`, `sessions`, `models`, `jobs`, `evaluations`, `calibrations`, `tracks` and
+//! `subjects`, `sessions`, `models`, `jobs`, `evaluations`, `calibrations`, `tracks`, `alerts` and
 //! `estimates` (positions: streams, blocks, checkpoints).
 //!
 //! One SQL text serves both backends: `$1, $2, ...` parameters (SQLite reads `$N` as parameter
@@ -43,7 +43,7 @@ pub enum StoreError {
     BadUrl(String),
 }
 
-type Result<T> = std::result::Result<T, StoreError>;
+pub type Result<T> = std::result::Result<T, StoreError>;
 
 mod estimates;
 pub use estimates::{
@@ -52,6 +52,10 @@ pub use estimates::{
 };
 mod tracks;
 pub use tracks::{NewTrack, TrackRow};
+mod alerts;
+pub use alerts::{AlertFilter, AlertRow, NewAlert};
+mod sites;
+pub use sites::{PlanInfo, SiteRow, SiteSettings, ZoneRow};
 mod calibrations;
 pub use calibrations::{CalibrationRow, NewCalibration};
 mod tokens;

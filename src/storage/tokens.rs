@@ -148,6 +148,15 @@ impl Store {
         Ok(())
     }
 
+    /// A token's label (`None` when it has none or does not exist).
+    pub async fn token_label(&self, id: i64) -> Result<Option<String>> {
+        let label: Option<Option<String>> = on_pool!(self, p => sqlx::query_scalar("SELECT label FROM tokens WHERE id = $1")
+            .bind(id)
+            .fetch_optional(p)
+            .await)?;
+        Ok(label.flatten())
+    }
+
     /// The token with this hash, if any.
     pub async fn token_by_hash(&self, hash: &str) -> Result<Option<TokenInfo>> {
         let row: Option<(i64, String)> = on_pool!(self, p => sqlx::query_as("SELECT id, role FROM tokens WHERE hash = $1")
