@@ -42,6 +42,7 @@ async fn run() {
         shed_after_ms: posetrack::service::DEFAULT_SHED_AFTER_MS,
         retention_days: None,
         nats: None,
+        safety: Default::default(),
     })
     .await
     .unwrap();

@@ -1106,7 +1106,46 @@ fn the_typed_messages_and_the_committed_schema_agree() {
         cov: [0.0; 3],
         novelty: 0.0,
         novel: false,
+        posture: None,
     };
+    let mut lying = pos.clone();
+    lying.posture = Some(posetrack::service::safety::PostureView {
+        posture: posetrack::core::posture::Posture::LyingSide,
+        confidence: 0.9,
+        since: 0.25,
+        figure: posetrack::service::safety::FigureView {
+            trunk: [0.0, 1.0, 0.0],
+            thighs: [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]],
+            shins: [[0.0, 0.0, -1.0]; 2],
+        },
+    });
+    use posetrack::service::alerts::{
+        Acknowledgement, Alert, AlertChange, AlertKindName, AlertNotice,
+    };
+    let alert = Alert {
+        id: 4,
+        subject_id: 1,
+        stream_id: "ab".into(),
+        kind: AlertKindName::StreamLost,
+        detail: Some(json!({"reason": "disconnected", "last_t": 0.5})),
+        started_t: 0.5,
+        started_at: 1_700_000_000_000,
+        ended_t: None,
+        ended_at: None,
+        active: true,
+        position: [1.0, 2.0, 0.0],
+        acknowledgement: Some(Acknowledgement {
+            token_id: 2,
+            label: Some("Cmdr Vega".into()),
+            at: 1_700_000_001_000,
+        }),
+    };
+    let mut cleared = alert.clone();
+    cleared.kind = AlertKindName::Zone;
+    cleared.ended_t = Some(1.5);
+    cleared.ended_at = Some(1_700_000_002_000);
+    cleared.active = false;
+    cleared.acknowledgement = None;
     let to_gateway = [
         GatewayOut::Opened {
             stream_id: "ab".into(),
@@ -1155,13 +1194,24 @@ fn the_typed_messages_and_the_committed_schema_agree() {
     let to_operator = [
         OperatorOut::Snapshot {
             subjects: Some(vec![1, 2]),
-            positions: vec![pos.clone()],
+            positions: vec![pos.clone(), lying.clone()],
+            alerts: vec![alert.clone()],
         },
         OperatorOut::Snapshot {
             subjects: None,
             positions: vec![],
+            alerts: vec![],
         },
         OperatorOut::Estimate(pos.clone()),
+        OperatorOut::Estimate(lying),
+        OperatorOut::Alert(AlertNotice {
+            event: AlertChange::Raised,
+            alert,
+        }),
+        OperatorOut::Alert(AlertNotice {
+            event: AlertChange::Cleared,
+            alert: cleared,
+        }),
         OperatorOut::Lagged { missed: 7 },
         OperatorOut::Error(ErrorMsg::bad_message("m", "subjects")),
     ];
@@ -1195,5 +1245,5 @@ fn the_typed_messages_and_the_committed_schema_agree() {
     assert_eq!(count("gateway_to_service"), GatewayIn::TYPES.len());
     assert_eq!(count("service_to_gateway"), 6);
     assert_eq!(count("operator_to_service"), 1);
-    assert_eq!(count("service_to_operator"), 4);
+    assert_eq!(count("service_to_operator"), 5);
 }

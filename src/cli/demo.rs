@@ -36,6 +36,16 @@ pub struct DemoArgs {
     /// Stop after one pass over the replayed trials instead of looping.
     #[arg(long)]
     pub once: bool,
+    /// After every N-th walk the subject falls (onto its front, within half a second) and lies
+    /// still for `--lie-s`, so the dashboard shows the safety alerts; 0: never.
+    #[arg(long, default_value_t = 2)]
+    pub fall_every: usize,
+    /// Seconds the fallen subject lies still before getting up (45: a fall, then the motionless
+    /// pre-alert at 30 s and the alarm at 40 s with the default thresholds).
+    #[arg(long, default_value_t = 45.0)]
+    pub lie_s: f64,
+    #[command(flatten)]
+    pub alerts: super::serve::AlertArgs,
 }
 
 const WHERE_TO_GET_DATA: &str = "\
@@ -208,19 +218,20 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
         shed_after_ms: crate::service::DEFAULT_SHED_AFTER_MS,
         retention_days: None,
         nats: None,
+        safety: a.alerts.config(),
     };
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?
-        .block_on(demo(cfg, data, a.speed, a.once))
+        .block_on(demo(cfg, data, a))
 }
 
 async fn demo(
     cfg: ServerConfig,
     data: DemoData,
-    speed: f64,
-    once: bool,
+    a: DemoArgs,
 ) -> Result<(), Box<dyn std::error::Error>> {
+    let (speed, once) = (a.speed, a.once);
     let stop = crate::http::StopSignal::install()?;
     let server = Server::start(cfg.clone()).await?;
     let admin = server
@@ -325,10 +336,24 @@ async fn demo(
         .collect::<Result<_, _>>()?;
     let ws_url = format!("ws://{addr}/api/v1/ws/gateway?token={gateway}");
     let replay = async {
+        let mut walks = 0usize;
         loop {
             for s in &sessions {
-                println!("  walking {} ({:.0} s)", s.name, s.duration() / speed);
-                if let Err(e) = crate::client::replay_session(&ws_url, sid, s, speed).await {
+                walks += 1;
+                let mut frames = s.frames.clone();
+                if a.fall_every > 0 && walks.is_multiple_of(a.fall_every) {
+                    frames.extend(crate::client::fall_frames(s, a.lie_s));
+                    println!(
+                        "  walking {} ({:.0} s), then falling and lying still for {:.0} s",
+                        s.name,
+                        s.duration() / speed,
+                        a.lie_s / speed
+                    );
+                } else {
+                    println!("  walking {} ({:.0} s)", s.name, s.duration() / speed);
+                }
+                if let Err(e) = crate::client::replay_frames(&ws_url, sid, s, &frames, speed).await
+                {
                     eprintln!("replay of {}: {e}", s.name);
                 }
             }

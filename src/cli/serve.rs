@@ -34,6 +34,52 @@ pub struct ServeArgs {
     /// a shared PostgreSQL `--db`.
     #[arg(long, env = "POSETRACK_NATS")]
     pub nats: Option<String>,
+    #[command(flatten)]
+    pub alerts: AlertArgs,
+}
+
+/// The alert thresholds (seconds), as NFPA 1982 PASS devices have them by default.
+#[derive(Debug, Clone, Args)]
+pub struct AlertArgs {
+    /// Motionless pre-alert after this many seconds without motion.
+    #[arg(long, env = "POSETRACK_ALERT_MOTIONLESS_PRE_S", default_value_t = 30.0)]
+    pub alert_motionless_pre_s: f64,
+    /// Motionless alarm after this many seconds without motion.
+    #[arg(
+        long,
+        env = "POSETRACK_ALERT_MOTIONLESS_ALARM_S",
+        default_value_t = 40.0
+    )]
+    pub alert_motionless_alarm_s: f64,
+    /// A fall: lying within this many seconds of being upright.
+    #[arg(long, env = "POSETRACK_ALERT_FALL_WINDOW_S", default_value_t = 2.0)]
+    pub alert_fall_window_s: f64,
+    /// Lying alert after this many seconds lying.
+    #[arg(long, env = "POSETRACK_ALERT_LYING_S", default_value_t = 60.0)]
+    pub alert_lying_s: f64,
+    /// Novel-motion alert after this many seconds of novel estimates only.
+    #[arg(long, env = "POSETRACK_ALERT_NOVEL_S", default_value_t = 10.0)]
+    pub alert_novel_s: f64,
+    /// Stream-lost alert after this many seconds without samples on an open stream.
+    #[arg(long, env = "POSETRACK_STREAM_LOST_S", default_value_t = crate::service::safety::DEFAULT_STREAM_LOST_S)]
+    pub stream_lost_s: f64,
+}
+
+impl AlertArgs {
+    pub fn config(&self) -> crate::service::safety::SafetyConfig {
+        let d = crate::core::alerts::AlertConfig::default();
+        crate::service::safety::SafetyConfig {
+            alerts: crate::core::alerts::AlertConfig {
+                motionless_pre_s: self.alert_motionless_pre_s,
+                motionless_alarm_s: self.alert_motionless_alarm_s,
+                fall_window_s: self.alert_fall_window_s,
+                lying_s: self.alert_lying_s,
+                novel_s: self.alert_novel_s,
+                ..d
+            },
+            stream_lost_s: self.stream_lost_s,
+        }
+    }
 }
 
 /// `posetrack token ...`.
@@ -86,6 +132,7 @@ pub fn serve(a: ServeArgs) -> Result<(), Box<dyn std::error::Error>> {
         shed_after_ms: a.shed_after_ms,
         retention_days: a.retention_days,
         nats: a.nats,
+        safety: a.alerts.config(),
     };
     runtime()?.block_on(crate::http::serve(cfg))?;
     Ok(())

@@ -34,7 +34,12 @@ impl Auth {
         } else {
             let names: Vec<&str> = roles.iter().map(|r| r.as_str()).collect();
             Err(ApiError::forbidden(format!(
-                "a {} token cannot do this; it needs admin or {}",
+                "{} {} token cannot do this; it needs admin or {}",
+                if self.info.role == Role::Analyst {
+                    "an"
+                } else {
+                    "a"
+                },
                 self.info.role.as_str(),
                 names.join(" or ")
             ))

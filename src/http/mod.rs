@@ -1,6 +1,7 @@
 //! The HTTP and WebSocket layer (axum): routes under `/api/v1`, the OpenAPI document (utoipa),
 //! interactive docs at `/docs`, the static pages at `/`, and the server's start and graceful stop.
 
+pub mod alerts;
 pub mod auth;
 pub mod calibrations;
 pub mod error;
@@ -11,6 +12,7 @@ pub mod middleware;
 pub mod models;
 pub mod positions;
 pub mod sessions;
+pub mod sites;
 pub mod subjects;
 pub mod tracks;
 pub mod ws_gateway;
@@ -55,6 +57,8 @@ pub const MAX_BODY_BYTES: usize = 512 << 20;
         (name = "tracks", description = "Tracking stored sessions offline, with or without ground truth"),
         (name = "positions", description = "Live and past positions"),
         (name = "live", description = "WebSockets for gateways and operators"),
+        (name = "alerts", description = "Safety alerts (motionless, fall, lying, novel motion, stream lost, zones): list, acknowledge"),
+        (name = "sites", description = "Site plans, floors and zones"),
         (name = "access", description = "Tokens"),
         (name = "health", description = "Liveness"),
     )
@@ -113,6 +117,7 @@ fn api() -> OpenApiRouter<Arc<AppState>> {
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .routes(routes!(healthz))
         .routes(routes!(subjects::create_token))
+        .routes(routes!(subjects::token_self))
         .routes(routes!(subjects::create_subject, subjects::list_subjects))
         .routes(routes!(
             subjects::get_subject,
@@ -150,6 +155,18 @@ fn api() -> OpenApiRouter<Arc<AppState>> {
         .routes(routes!(tracks::download_track))
         .routes(routes!(ws_gateway::gateway_ws))
         .routes(routes!(ws_live::live_ws))
+        .routes(routes!(alerts::list_alerts))
+        .routes(routes!(alerts::get_alert))
+        .routes(routes!(alerts::acknowledge_alert))
+        .routes(routes!(sites::create_site, sites::list_sites))
+        .routes(routes!(
+            sites::get_site,
+            sites::update_site,
+            sites::delete_site
+        ))
+        .routes(routes!(sites::put_plan, sites::get_plan))
+        .routes(routes!(sites::create_zone))
+        .routes(routes!(sites::update_zone, sites::delete_zone))
 }
 
 /// The OpenAPI document (what `/api/v1/openapi.json` serves and `openapi/openapi.json` holds):
@@ -318,6 +335,8 @@ pub struct ServerConfig {
     pub retention_days: Option<u32>,
     /// The NATS server the replicas share (`nats://host:4222`), if this is one of several.
     pub nats: Option<String>,
+    /// The alert thresholds.
+    pub safety: crate::service::safety::SafetyConfig,
 }
 
 impl ServerConfig {
@@ -331,6 +350,7 @@ impl ServerConfig {
             shed_after_ms: crate::service::DEFAULT_SHED_AFTER_MS,
             retention_days: None,
             nats: None,
+            safety: Default::default(),
         }
     }
 }
@@ -358,6 +378,7 @@ pub struct Server {
     task: tokio::task::JoinHandle<std::io::Result<()>>,
     worker: tokio::task::JoinHandle<()>,
     writer: tokio::task::JoinHandle<()>,
+    alert_task: tokio::task::JoinHandle<()>,
 }
 
 /// Why the server could not start.
@@ -374,6 +395,8 @@ pub enum StartError {
     Signals(std::io::Error),
     #[error("{0}")]
     Bus(#[from] crate::service::bus::BusError),
+    #[error("alert settings: {0}")]
+    Safety(String),
 }
 
 impl Server {
@@ -381,6 +404,7 @@ impl Server {
     /// (creating and migrating it), creates the first admin token if there is none (or replaces
     /// one that was never shown), queues unfinished jobs again and starts serving.
     pub async fn start(cfg: ServerConfig) -> Result<Server, StartError> {
+        cfg.safety.validate().map_err(StartError::Safety)?;
         let listener = tokio::net::TcpListener::bind(&cfg.bind)
             .await
             .map_err(|source| StartError::Bind {
@@ -433,6 +457,8 @@ impl Server {
         app_state.replica_id = replica_id;
         app_state.metrics_token = cfg.metrics_token.as_deref().map(crate::service::token_hash);
         app_state.shed_after_s = cfg.shed_after_ms as f64 / 1000.0;
+        let (alerts, alert_rx) = crate::service::alerts::Alerts::new(cfg.safety);
+        app_state.alerts = alerts;
         if let Some(url) = &cfg.nats {
             let outbox = hub
                 .outbox(crate::service::bus::OUTBOX)
@@ -458,6 +484,24 @@ impl Server {
             }
         }
         let worker = tokio::spawn(jobs::run(state.clone(), rx, stop_rx.clone()));
+        crate::service::sites::load(&state)
+            .await
+            .map_err(|e| StartError::Safety(format!("loading the sites: {e}")))?;
+        let alert_task = tokio::spawn(crate::service::alerts::run(
+            store.clone(),
+            hub.clone(),
+            state.metrics.clone(),
+            alert_rx,
+            stop_rx.clone(),
+        ));
+        tokio::spawn(crate::service::alerts::supervise(
+            state.clone(),
+            stop_rx.clone(),
+        ));
+        tokio::spawn(crate::service::sites::reload(
+            state.clone(),
+            stop_rx.clone(),
+        ));
         tokio::spawn(crate::service::upkeep::run(
             store.clone(),
             cfg.retention_days,
@@ -482,6 +526,7 @@ impl Server {
             task,
             worker,
             writer,
+            alert_task,
         })
     }
 
@@ -501,7 +546,19 @@ impl Server {
         let _ = self.task.await;
         let _ = self.worker.await;
         self.state.hub.flush().await;
-        let Server { state, writer, .. } = self;
+        let Server {
+            state,
+            writer,
+            alert_task,
+            ..
+        } = self;
+        // The alert task stores what is queued, then ends.
+        if tokio::time::timeout(std::time::Duration::from_secs(5), alert_task)
+            .await
+            .is_err()
+        {
+            tracing::warn!("the alert task did not end within 5 s of the stop");
+        }
         let store = state.store.clone();
         if let Some(bus) = &state.bus {
             bus.stop();

@@ -297,6 +297,19 @@ pub struct CreatedToken {
     pub subjects: Vec<i64>,
 }
 
+/// The calling token: its role, label and subjects (any token; what the dashboard shows and
+/// which controls it offers).
+#[utoipa::path(get, path = "/api/v1/tokens/self", tag = "access",
+    responses((status = 200, body = crate::service::TokenSelf), (status = 401, body = ErrorBody)),
+    security(("bearer" = [])))]
+pub async fn token_self(
+    State(state): State<Arc<AppState>>,
+    auth: Auth,
+) -> ApiResult<Json<crate::service::TokenSelf>> {
+    let info = auth.require(&[Role::Analyst, Role::Operator, Role::Gateway])?;
+    Ok(Json(crate::service::token_self(&state.store, info).await?))
+}
+
 #[utoipa::path(post, path = "/api/v1/tokens", tag = "access",
     request_body = NewToken,
     params(("Idempotency-Key" = Option<String>, Header, description = "Makes a retry safe: the same key with the same body answers the first answer again, secret included (kept sealed with a key derived from the caller's token; 24 hours)")),

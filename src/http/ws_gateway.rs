@@ -163,8 +163,8 @@ async fn connection(state: Arc<AppState>, info: TokenInfo, mut socket: WebSocket
     let id = stream.id();
     tracing::info!(stream = %id, protocol = stream.protocol, "gateway stream open");
     state.metrics.streams_open.inc();
-    serve_stream(&state, &stream, &mut socket).await;
-    stream.detach();
+    let lost = serve_stream(&state, &stream, &mut socket).await;
+    stream.detach(&state, lost);
     state.metrics.streams_open.dec();
 }
 
@@ -174,8 +174,9 @@ enum Flow {
     Stop,
 }
 
-/// The loop of an attached stream, until the gateway closes it or goes away.
-async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocket) {
+/// The loop of an attached stream, until the gateway closes it or goes away. True when it went
+/// away without `close` (neither closed nor the service stopping): the stream is lost.
+async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocket) -> bool {
     let mut shutdown = state.shutdown.clone();
     // One future for the whole connection (not one per message).
     let stop = stopped(&mut shutdown);
@@ -185,7 +186,7 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
             _ = &mut stop => {
                 state.hub.flush().await;
                 close_with(socket, close::GOING_AWAY, "the service is shutting down; resume later").await;
-                return;
+                return false;
             }
             m = socket.recv() => m,
         };
@@ -238,7 +239,7 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
             }
             (_, Incoming::Msg(GatewayIn::Close {})) => {
                 close_stream(state, stream, socket).await;
-                return;
+                return false;
             }
             (_, Incoming::Msg(GatewayIn::Open { .. } | GatewayIn::Resume { .. })) => {
                 close_with(socket, close::PROTOCOL, "the stream is already open").await;
@@ -260,6 +261,7 @@ async fn serve_stream(state: &AppState, stream: &Attached, socket: &mut WebSocke
         }
     }
     tracing::info!(stream = %stream.id(), "gateway disconnected; the stream can be resumed");
+    true
 }
 
 /// Why a message of the other protocol is refused.

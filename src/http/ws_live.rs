@@ -46,7 +46,10 @@ impl Filter {
         Ok(Filter(ids.map(|v| v.into_iter().collect())))
     }
     fn wants(&self, p: &Position) -> bool {
-        self.0.as_ref().is_none_or(|s| s.contains(&p.subject_id))
+        self.has(p.subject_id)
+    }
+    fn has(&self, subject_id: i64) -> bool {
+        self.0.as_ref().is_none_or(|s| s.contains(&subject_id))
     }
     fn ids(&self) -> Option<Vec<i64>> {
         self.0.as_ref().map(|s| {
@@ -102,11 +105,19 @@ async fn snapshot(state: &AppState, socket: &mut WebSocket, filter: &Filter) -> 
         .into_iter()
         .filter(|p| filter.wants(p))
         .collect();
+    let alerts = match crate::service::alerts::open(state).await {
+        Ok(a) => a.into_iter().filter(|a| filter.has(a.subject_id)).collect(),
+        Err(e) => {
+            tracing::error!(error = %e, "reading the open alerts for a snapshot failed");
+            Vec::new()
+        }
+    };
     send(
         socket,
         to_text(&OperatorOut::Snapshot {
             subjects: filter.ids(),
             positions,
+            alerts,
         }),
     )
     .await
@@ -127,6 +138,7 @@ async fn connection(state: Arc<AppState>, filter: Filter, mut socket: WebSocket)
 async fn serve_operator(state: &AppState, mut filter: Filter, socket: &mut WebSocket) {
     // Subscribe before the snapshot, so nothing falls between them.
     let mut rx = state.hub.subscribe();
+    let mut alerts = state.hub.subscribe_alerts();
     let mut shutdown = state.shutdown.clone();
     if !snapshot(state, socket, &filter).await {
         return;
@@ -164,6 +176,19 @@ async fn serve_operator(state: &AppState, mut filter: Filter, socket: &mut WebSo
                 }
                 Err(RecvError::Lagged(n)) => {
                     if !skip_ahead(state, socket, &filter, &mut rx, n).await { break; }
+                }
+                Err(RecvError::Closed) => break,
+            },
+            a = alerts.recv() => match a {
+                Ok(n) => {
+                    if filter.has(n.alert.subject_id) && !send(socket, to_text(&OperatorOut::Alert((*n).clone()))).await {
+                        break;
+                    }
+                }
+                // Alerts are never skipped: an operator that fell behind gets the snapshot
+                // again, with every open alert.
+                Err(RecvError::Lagged(_)) => {
+                    if !snapshot(state, socket, &filter).await { break; }
                 }
                 Err(RecvError::Closed) => break,
             },

@@ -29,6 +29,10 @@ pub const OUTBOX: usize = 65_536;
 pub enum Control {
     /// A subject was deleted: forget its latest position and streams.
     SubjectDeleted { subject_id: i64 },
+    /// An alert was raised, cleared or acknowledged on another replica.
+    Alert(Box<super::alerts::AlertNotice>),
+    /// Sites or zones changed: read them again.
+    SitesChanged,
 }
 
 /// Why the bus could not start.
@@ -307,6 +311,8 @@ async fn receive(
                 }
                 match serde_json::from_slice::<Control>(&m.payload) {
                     Ok(Control::SubjectDeleted { subject_id }) => hub.forget_subject_here(subject_id),
+                    Ok(Control::Alert(notice)) => hub.publish_alert_here(*notice),
+                    Ok(Control::SitesChanged) => hub.sites_notify().notify_one(),
                     Err(e) => tracing::warn!(error = %e, "a control event from NATS does not parse"),
                 }
             }
@@ -336,6 +342,17 @@ mod tests {
             cov: [0.001, 0.0, 0.0015],
             novelty: 0.7,
             novel: false,
+            // The posture travels with the position (replicas' operators see it too).
+            posture: Some(crate::service::safety::PostureView {
+                posture: crate::core::posture::Posture::LyingProne,
+                confidence: 0.75,
+                since: 0.25,
+                figure: crate::service::safety::FigureView {
+                    trunk: [1.0, 0.0, 0.0],
+                    thighs: [[0.0, 0.0, -1.0]; 2],
+                    shins: [[0.0, 0.0, -1.0]; 2],
+                },
+            }),
         }
     }
 

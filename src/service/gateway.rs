@@ -324,11 +324,11 @@ pub async fn open(
         .await
         .map_err(internal)?;
     let core = StreamCore {
-        id: Arc::from(id),
+        id: Arc::from(id.as_str()),
         num,
         subject_id,
         model_version: version,
-        model,
+        model: model.clone(),
         tracker,
         next_seq: 0,
         last: None,
@@ -336,6 +336,7 @@ pub async fn open(
         durable: Arc::new(AtomicI64::new(-1)),
         clock: None,
         v2,
+        safety: safety_for(state, subject_id, &id, &model),
     };
     let msg = opened(&core, false);
     let protocol = protocol_of(&core);
@@ -428,7 +429,7 @@ pub async fn resume(
             (tracker_for(&model, &legacy, None)?, l.seq)
         }
     };
-    Ok(attach_resumed(
+    attach_resumed(
         state,
         generation,
         &row,
@@ -437,7 +438,8 @@ pub async fn resume(
         durable_seq,
         last,
         None,
-    ))
+    )
+    .await
 }
 
 /// Resumes a protocol-2 stream after a restart of the service. Its aligner, AHRS filters and a
@@ -494,7 +496,7 @@ async fn resume_v2(
         (start.initial_position, start.initial_heading),
         after,
     )?;
-    Ok(attach_resumed(
+    attach_resumed(
         state,
         generation,
         &row,
@@ -503,12 +505,13 @@ async fn resume_v2(
         durable_seq,
         last,
         Some(Box::new(v2)),
-    ))
+    )
+    .await
 }
 
 /// A resumed stream's core, registered with the hub: what protocol 1 and 2 resumes share.
 #[allow(clippy::too_many_arguments)]
-fn attach_resumed(
+async fn attach_resumed(
     state: &AppState,
     generation: u64,
     row: &crate::storage::StreamRow,
@@ -517,8 +520,13 @@ fn attach_resumed(
     durable_seq: i64,
     last: Option<crate::storage::EstimateRow>,
     v2: Option<Box<V2Stream>>,
-) -> Attached {
+) -> Result<Attached, StreamError> {
     let protocol = if v2.is_some() { 2 } else { 1 };
+    // The alerts open in storage are this stream's still (raised before a restart, or by the
+    // replica that fed it until a handover): cleared when their condition ends.
+    let mut safety = safety_for(state, row.subject_id, &row.id, &model);
+    let open = state.store.open_alerts(&row.id).await.map_err(internal)?;
+    safety.assume_open(open.into_iter().map(|a| a.key));
     let core = StreamCore {
         id: Arc::from(row.id.as_str()),
         num: row.num,
@@ -535,14 +543,31 @@ fn attach_resumed(
         durable: Arc::new(AtomicI64::new(durable_seq)),
         clock: None,
         v2,
+        safety,
     };
     let opened = opened(&core, true);
-    Attached {
+    Ok(Attached {
         stream: state.hub.insert_stream(core),
         generation,
         opened,
         protocol,
-    }
+    })
+}
+
+/// A new stream's safety state.
+fn safety_for(
+    state: &AppState,
+    subject_id: i64,
+    stream_id: &str,
+    model: &TranslationModel,
+) -> super::safety::Safety {
+    super::safety::Safety::new(
+        subject_id,
+        stream_id,
+        &model.features.devices,
+        state.alerts.config,
+        state.alerts.sites.clone(),
+    )
 }
 
 /// How long new streams are refused after a sample was shed.
@@ -669,7 +694,7 @@ impl Attached {
                 orientations: &s.orientations,
                 heading: s.heading,
             }) {
-                Ok(e) => positions.push(core.position(&e)),
+                Ok(e) => positions.push(core.position(&e, &s.orientations, arrived)),
                 Err(e) => errors.push(ErrorMsg {
                     code: "bad_sample",
                     message: format!("sample: {e}"),
@@ -679,6 +704,7 @@ impl Attached {
             }
         }
         queue(permit, &core, positions.iter());
+        state.alerts.submit(core.safety.take_jobs(), &state.metrics);
         Ok(Outcome::Stepped(Stepped { positions, errors }))
     }
 
@@ -712,8 +738,9 @@ impl Attached {
                 });
             }
         };
-        let fx = gateway_v2::step(&mut core, items, batch);
+        let fx = gateway_v2::step(&mut core, items, batch, arrived);
         queue(permit, &core, fx.positions.iter().map(|(p, _)| p));
+        state.alerts.submit(core.safety.take_jobs(), &state.metrics);
         Ok(Outcome::Stepped(fx))
     }
 
@@ -738,11 +765,16 @@ impl Attached {
     }
 
     /// The connection went away: the stream stays in memory for a resume, attached to no
-    /// connection (unless a newer connection already took it over).
-    pub fn detach(&self) {
+    /// connection (unless a newer connection already took it over). `lost`: it went away
+    /// without `close` (not at the service's stop), which raises a stream-lost alert.
+    pub fn detach(&self, state: &AppState, lost: bool) {
         let mut core = self.stream.lock().expect("stream lock");
         if core.owner == self.generation {
             core.owner = super::live::DETACHED;
+            if lost {
+                core.safety.disconnected();
+                state.alerts.submit(core.safety.take_jobs(), &state.metrics);
+            }
         }
     }
 
@@ -757,6 +789,11 @@ impl Attached {
         state.hub.flush().await;
         state.store.close_stream(&id).await.map_err(internal)?;
         state.hub.remove_stream(&id);
+        {
+            let mut core = self.stream.lock().expect("stream lock");
+            core.safety.closed();
+            state.alerts.submit(core.safety.take_jobs(), &state.metrics);
+        }
         Ok(self.stream.lock().expect("stream lock").next_seq)
     }
 }

@@ -410,6 +410,8 @@ pub struct Effects {
     pub calibrations: Vec<CalibrationMsg>,
     /// The timestamps are not in the declared unit: the stream is closed with this error.
     pub fatal: Option<ErrorMsg>,
+    /// Hub-clock time the message arrived (the safety state's clock for its frames).
+    pub arrived: f64,
 }
 
 impl Effects {
@@ -586,8 +588,11 @@ fn take(v2: &V2Stream, items: Vec<DeviceItem>, batch: bool, fx: &mut Effects) ->
 }
 
 /// Steps one message's device samples (`batch`: errors name the sample's index).
-pub fn step(core: &mut StreamCore, items: Vec<DeviceItem>, batch: bool) -> Effects {
-    let mut fx = Effects::default();
+pub fn step(core: &mut StreamCore, items: Vec<DeviceItem>, batch: bool, arrived: f64) -> Effects {
+    let mut fx = Effects {
+        arrived,
+        ..Effects::default()
+    };
     let Some(v2) = core.v2.as_deref_mut() else {
         return fx;
     };
@@ -767,7 +772,7 @@ fn frame(core: &mut StreamCore, g: f64, raw: Vec<[f64; 4]>, fx: &mut Effects) {
         heading: None,
     }) {
         Ok(e) => {
-            let p = core.position(&e);
+            let p = core.position(&e, &orientations, fx.arrived);
             fx.positions.push((p, calibrated));
         }
         Err(e) => fx.errors.push(ErrorMsg {

@@ -7,6 +7,7 @@
 
 use super::metrics::Metrics;
 use crate::core::model::TranslationModel;
+use crate::core::session::Orientation;
 use crate::core::tracker::TrackerState;
 use crate::core::tracker::{Estimate, Tracker};
 use crate::storage::{BlockCutter, BlockWrite, CheckpointRow, EstimateRow, Packed, Store};
@@ -20,6 +21,9 @@ use utoipa::ToSchema;
 
 /// Capacity of the operators' broadcast channel, in estimates.
 pub const LIVE_CAPACITY: usize = 4096;
+/// Capacity of the operators' alert channel, in changes (an operator that falls this far behind
+/// gets the open alerts again).
+pub const ALERT_CAPACITY: usize = 1024;
 /// Gateway messages queued for the writer at most: with single samples 65,536 estimates, about
 /// 0.65 s of 1000 gateways at 100 Hz. A message that finds the queue full is shed (the gateway
 /// is told), never waits.
@@ -71,6 +75,10 @@ pub struct Position {
     /// `novelty` above the model's threshold: the posture change is unlike anything trained on,
     /// so the estimate is less trustworthy than `sigma_m` says.
     pub novel: bool,
+    /// The subject's posture at this sample, live only (absent from history, and for models
+    /// whose devices do not cover the pelvis and legs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub posture: Option<super::safety::PostureView>,
 }
 
 impl Position {
@@ -91,6 +99,7 @@ impl Position {
             cov: r.cov,
             novelty: r.novelty,
             novel: r.novel,
+            posture: None,
         }
     }
     /// The values a block stores.
@@ -136,6 +145,8 @@ pub struct StreamCore {
     pub clock: Option<(f64, f64)>,
     /// Protocol 2's state (device map, alignment, AHRS, calibration); `None` for protocol 1.
     pub v2: Option<Box<super::gateway_v2::V2Stream>>,
+    /// Posture and alerts.
+    pub safety: super::safety::Safety,
 }
 
 /// [`StreamCore::owner`] of a stream no connection is attached to (generations start at 1).
@@ -158,8 +169,22 @@ impl StreamCore {
         offset - reference
     }
 
-    /// Turns a tracker estimate into the next position of the stream.
-    pub fn position(&mut self, e: &Estimate) -> Position {
+    /// Turns a tracker estimate of a sample with `orientations`, arrived at hub time
+    /// `arrived`, into the next position of the stream, and feeds it to the safety state.
+    pub fn position(
+        &mut self,
+        e: &Estimate,
+        orientations: &[Orientation],
+        arrived: f64,
+    ) -> Position {
+        let posture = self.safety.observe(
+            &self.model.features.devices,
+            orientations,
+            e.t,
+            e.position,
+            e.novel,
+            arrived,
+        );
         let p = Position {
             subject_id: self.subject_id,
             stream_id: self.id.clone(),
@@ -176,6 +201,7 @@ impl StreamCore {
             cov: e.cov,
             novelty: e.novelty,
             novel: e.novel,
+            posture,
         };
         self.next_seq += 1;
         self.last = Some(p.clone());
@@ -222,6 +248,10 @@ pub enum Outbound {
 /// The live hub.
 pub struct LiveHub {
     live: broadcast::Sender<Arc<Position>>,
+    /// Alert changes, to the operators (rare: a full channel means an operator stalled).
+    alerts: broadcast::Sender<Arc<super::alerts::AlertNotice>>,
+    /// Wakes [`super::sites::reload`]: a site or zone changed (here or on another replica).
+    sites: Arc<tokio::sync::Notify>,
     /// To the other replicas, when there are any (`--nats`).
     outbox: std::sync::OnceLock<mpsc::Sender<Outbound>>,
     /// Positions the outbox could not take (NATS behind): `posetrack_nats_outbox_dropped`.
@@ -297,6 +327,8 @@ impl LiveHub {
         });
         let hub = LiveHub {
             live,
+            alerts: broadcast::channel(ALERT_CAPACITY).0,
+            sites: Arc::new(tokio::sync::Notify::new()),
             outbox: std::sync::OnceLock::new(),
             outbox_dropped,
             latest: RwLock::new(latest.into_iter().map(|p| (p.subject_id, p)).collect()),
@@ -529,6 +561,51 @@ impl LiveHub {
                 .map(|s| s.subject_id != subject_id)
                 .unwrap_or(false)
         });
+    }
+
+    /// Announces an alert change to the operators, here and on the other replicas.
+    pub fn publish_alert(&self, notice: super::alerts::AlertNotice) {
+        if let Some(o) = self.outbox.get()
+            && o.try_send(Outbound::Control(super::bus::Control::Alert(Box::new(
+                notice.clone(),
+            ))))
+            .is_err()
+        {
+            self.outbox_dropped.inc();
+        }
+        self.publish_alert_here(notice);
+    }
+
+    /// Announces an alert change to this replica's operators.
+    pub fn publish_alert_here(&self, notice: super::alerts::AlertNotice) {
+        let _ = self.alerts.send(Arc::new(notice));
+    }
+
+    /// Tells the other replicas that sites or zones changed (this one reloaded them).
+    pub fn sites_changed(&self) {
+        if let Some(o) = self.outbox.get() {
+            let _ = o.try_send(Outbound::Control(super::bus::Control::SitesChanged));
+        }
+    }
+
+    /// What [`super::sites::reload`] waits on.
+    pub fn sites_notify(&self) -> Arc<tokio::sync::Notify> {
+        self.sites.clone()
+    }
+
+    /// A receiver of every alert change.
+    pub fn subscribe_alerts(&self) -> broadcast::Receiver<Arc<super::alerts::AlertNotice>> {
+        self.alerts.subscribe()
+    }
+
+    /// Every stream held here (attached or waiting for a resume).
+    pub fn streams(&self) -> Vec<Arc<Mutex<StreamCore>>> {
+        self.streams
+            .lock()
+            .expect("streams lock")
+            .values()
+            .cloned()
+            .collect()
     }
 
     /// A receiver of every new position.
@@ -771,6 +848,7 @@ mod tests {
             cov: [0.0; 3],
             novelty: 0.0,
             novel: false,
+            posture: None,
         }
     }
 

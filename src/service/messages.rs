@@ -778,8 +778,12 @@ pub enum OperatorOut {
     Snapshot {
         subjects: Option<Vec<i64>>,
         positions: Vec<Position>,
+        /// The open alerts of the subscribed subjects, newest first (at most 1,000).
+        alerts: Vec<super::alerts::Alert>,
     },
     Estimate(Position),
+    /// An alert was raised, cleared or acknowledged.
+    Alert(super::alerts::AlertNotice),
     Lagged {
         missed: u64,
     },

@@ -30,6 +30,12 @@ pub struct JobLabels {
     pub status: String,
 }
 
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct AlertLabels {
+    /// The alert kind (`motionless_pre`, `fall`, `stream_lost`, `zone`, ...).
+    pub kind: String,
+}
+
 /// Which replica this is (`posetrack_replica_info`): every replica's `/metrics` is its own
 /// process's, and these labels tell the scrapes of replicas behind one address apart.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -83,6 +89,12 @@ pub struct Metrics {
     pub nats_received_bad: Counter,
     /// 1 while the NATS connection is up (set at each scrape; absent without `--nats`).
     pub nats_connected: Gauge,
+    /// Alerts this replica raised, cleared and had acknowledged, by kind.
+    pub alerts_raised: Family<AlertLabels, Counter>,
+    pub alerts_cleared: Family<AlertLabels, Counter>,
+    pub alerts_acknowledged: Family<AlertLabels, Counter>,
+    /// Alert events the alert queue could not take, or storage failed to record.
+    pub alerts_lost: Counter,
 }
 
 impl Default for Metrics {
@@ -126,6 +138,10 @@ impl Metrics {
             nats_received: Counter::default(),
             nats_received_bad: Counter::default(),
             nats_connected: Gauge::default(),
+            alerts_raised: Family::default(),
+            alerts_cleared: Family::default(),
+            alerts_acknowledged: Family::default(),
+            alerts_lost: Counter::default(),
             registry: Registry::default(),
         };
         r.register(
@@ -193,6 +209,26 @@ impl Metrics {
             "http_request_duration_seconds",
             "HTTP request durations by method, route and status",
             m.http_duration.clone(),
+        );
+        r.register(
+            "alerts_raised",
+            "Alerts raised on this replica's streams, by kind",
+            m.alerts_raised.clone(),
+        );
+        r.register(
+            "alerts_cleared",
+            "Alerts cleared on this replica's streams (their condition ended), by kind",
+            m.alerts_cleared.clone(),
+        );
+        r.register(
+            "alerts_acknowledged",
+            "Alerts acknowledged through this replica, by kind",
+            m.alerts_acknowledged.clone(),
+        );
+        r.register(
+            "alerts_lost",
+            "Alert events not recorded: the alert queue was full or storage failed",
+            m.alerts_lost.clone(),
         );
         if nats {
             r.register(

@@ -1,6 +1,7 @@
 //! The service's application layer, between the HTTP routes and storage: shared state, access
 //! tokens, the training queue, live tracking, uploads and evaluations.
 
+pub mod alerts;
 pub mod align;
 pub mod analysis;
 pub mod bus;
@@ -16,6 +17,8 @@ pub mod live;
 pub mod messages;
 pub mod metrics;
 pub mod recording;
+pub mod safety;
+pub mod sites;
 pub mod tracking;
 pub mod upkeep;
 
@@ -49,6 +52,8 @@ pub struct AppState {
     pub replica_id: String,
     /// The connection to the other replicas (`--nats`), if any.
     pub bus: Option<Arc<bus::Bus>>,
+    /// The alert queue, thresholds and sites' zones.
+    pub alerts: alerts::Alerts,
 }
 
 /// Default of `--shed-after-ms`: half a second. An estimate older than that is of little use to
@@ -76,6 +81,8 @@ impl AppState {
             shed_after_s: DEFAULT_SHED_AFTER_MS as f64 / 1000.0,
             replica_id: new_replica_id(),
             bus: None,
+            // Replaced by the server with its configured queue (whose task it runs).
+            alerts: alerts::Alerts::new(safety::SafetyConfig::default()).0,
         }
     }
 
@@ -158,6 +165,29 @@ pub fn new_token() -> String {
 /// The stored form of a token.
 pub fn token_hash(token: &str) -> String {
     sha256_hex(token.as_bytes())
+}
+
+/// What a token may do, as the dashboard asks for it (`GET /api/v1/tokens/self`).
+#[derive(Clone, Debug, serde::Serialize, utoipa::ToSchema)]
+pub struct TokenSelf {
+    pub id: i64,
+    pub role: Role,
+    pub label: Option<String>,
+    /// For gateway tokens: the subjects it may stream for.
+    pub subjects: Vec<i64>,
+}
+
+/// The calling token's role, label and subjects.
+pub async fn token_self(
+    store: &Store,
+    info: &crate::storage::TokenInfo,
+) -> ServiceResult<TokenSelf> {
+    Ok(TokenSelf {
+        id: info.id,
+        role: info.role,
+        label: store.token_label(info.id).await?,
+        subjects: info.subjects.clone(),
+    })
 }
 
 /// Creates a token and returns the secret (shown once; only its hash is stored). With an

@@ -163,18 +163,27 @@ impl TestServer {
 
     /// [`TestServer::start_on`] with a shed limit (`--shed-after-ms`).
     pub async fn start_with(db: impl Into<String>, shed_after_ms: u64) -> TestServer {
+        TestServer::start_configured(db, |c| c.shed_after_ms = shed_after_ms).await
+    }
+
+    /// [`TestServer::start_on`] with the configuration changed by `f`.
+    pub async fn start_configured(
+        db: impl Into<String>,
+        f: impl FnOnce(&mut ServerConfig),
+    ) -> TestServer {
         let db: String = db.into();
-        let server = Server::start(ServerConfig {
+        let mut cfg = ServerConfig {
             db: db.clone(),
             bind: "127.0.0.1:0".into(),
             static_dir: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("static"),
             metrics_token: Some(METRICS_TOKEN.into()),
-            shed_after_ms,
+            shed_after_ms: posetrack::service::DEFAULT_SHED_AFTER_MS,
             retention_days: None,
             nats: None,
-        })
-        .await
-        .expect("server starts");
+            safety: Default::default(),
+        };
+        f(&mut cfg);
+        let server = Server::start(cfg).await.expect("server starts");
         // The tests keep the token, as an operator who read it would.
         server.admin_token_shown().await.unwrap();
         let addr = server.addr;
