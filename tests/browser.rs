@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::server::{TestServer, train, upload_bvh};
+use common::server::{TestServer, fresh_db, train, upload_bvh};
 use common::{data_dir, data_file};
 use posetrack::core::sensors::NoisePreset;
 use posetrack::protocols::{LoadOptions, Protocol, load_session};
@@ -213,5 +213,140 @@ async fn dashboard_frame_rate_with_20_subjects_at_100_hz() {
         serde_json::to_string_pretty(&v).unwrap(),
     )
     .unwrap();
+    s.stop().await;
+}
+
+/// Issue 13 in the browser: a site with a plan (tests/browser/site-plan.svg) and two floors, a
+/// gateway walking and, once the page is ready, falling; the alert panel shows the fall within a
+/// second of the server raising it, the stick figure and badge follow the posture, the operator
+/// acknowledges, the floor selector and the plan work, an analyst-level token draws and deletes
+/// a zone, and the history timeline marks the alerts. Screenshots: target/browser/{alerts,
+/// posture,plan}.png.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn alerts_posture_and_site_plans_in_a_real_browser() {
+    use posetrack::core::alerts::AlertConfig;
+    use posetrack::service::safety::SafetyConfig;
+    let db = fresh_db("browser-alerts").await;
+    let mut s = TestServer::start_configured(db, |c| {
+        c.safety = SafetyConfig {
+            alerts: AlertConfig {
+                fall_window_s: 2.0,
+                lying_s: 2.0,
+                ..AlertConfig::default()
+            },
+            stream_lost_s: 5.0,
+        }
+    })
+    .await;
+    let (_, subj) = s
+        .post("/api/v1/subjects", &s.admin, &json!({"name": "S16"}))
+        .await;
+    let sid = subj["id"].as_i64().unwrap();
+    let files: Vec<PathBuf> = ["16_11", "16_13"]
+        .iter()
+        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
+        .collect();
+    let ids = upload_bvh(&s, &s.admin, sid, &files).await;
+    train_on(&s, sid, &ids).await;
+    let (st, op) = s
+        .post(
+            "/api/v1/tokens",
+            &s.admin,
+            &json!({"role": "operator", "label": "Cmdr Vega"}),
+        )
+        .await;
+    assert_eq!(st, 201, "{op}");
+    let operator = op["token"].as_str().unwrap().to_string();
+
+    // The site: 0.02 m per plan pixel, the map origin at plan pixel (400, 350).
+    let (st, site) = s
+        .post(
+            "/api/v1/sites",
+            &s.admin,
+            &json!({"name": "Station 7", "scale_m": 0.02, "origin_px": [400.0, 350.0],
+                    "floors": [{"name": "Ground", "base_m": -5.0, "height_m": 8.0},
+                               {"name": "First", "base_m": 3.0, "height_m": 3.0}]}),
+        )
+        .await;
+    assert_eq!(st, 201, "{site}");
+    let site_id = site["id"].as_i64().unwrap();
+    let svg = std::fs::read(browser_dir().join("site-plan.svg")).unwrap();
+    let (st, v) = s
+        .call(
+            s.req(
+                reqwest::Method::PUT,
+                &format!("/api/v1/sites/{site_id}/plan"),
+                &s.admin,
+            )
+            .header("content-type", "image/svg+xml")
+            .body(svg),
+        )
+        .await;
+    assert_eq!(st, 200, "{v}");
+    let (st, v) = s
+        .post(
+            &format!("/api/v1/sites/{site_id}/zones"),
+            &s.admin,
+            &json!({"name": "Corridor north", "floor": 0,
+                    "polygon": [[-1.0, 1.5], [2.4, 1.5], [2.4, 6.0], [-1.0, 6.0]]}),
+        )
+        .await;
+    assert_eq!(st, 201, "{v}");
+
+    // The gateway: two-second walks, over and over, until the page is ready; then a walk that
+    // ends in a fall (half a second), 10 s lying still and getting up; then walks again.
+    let walk = load_session(
+        &data_file("snu_long_walks_30fps/walk_normal_style_1.bvh"),
+        &LoadOptions::with_noise(NoisePreset::Mems, 0),
+    )
+    .unwrap();
+    let mut short = walk.clone();
+    short.frames.truncate(60);
+    let mut falls = short.frames.clone();
+    falls.extend(posetrack::client::fall_frames(&short, 10.0));
+    let ready = shot_dir().join("alerts-ready");
+    let _ = std::fs::remove_file(&ready);
+    let gateway = s.token("gateway", &[sid]).await;
+    let url = format!("{}/api/v1/ws/gateway?token={gateway}", s.ws_base);
+    let ready_seen = ready.clone();
+    let replay = tokio::spawn(async move {
+        let mut fallen = false;
+        loop {
+            let frames = if !fallen && ready_seen.exists() {
+                fallen = true;
+                &falls
+            } else {
+                &short.frames
+            };
+            posetrack::client::replay_frames(&url, sid, &short, frames, 1.0)
+                .await
+                .unwrap();
+        }
+    });
+    tokio::time::sleep(Duration::from_secs(2)).await;
+
+    let v = node(
+        "alerts.mjs",
+        &[
+            ("BASE_URL", s.base.clone()),
+            ("TOKEN", s.admin.clone()),
+            ("OPERATOR_TOKEN", operator),
+            ("SUBJECT_ID", sid.to_string()),
+            ("SITE_ID", site_id.to_string()),
+            ("READY_FILE", ready.display().to_string()),
+        ],
+    )
+    .await;
+    println!("alerts: {v}");
+    replay.abort();
+    let latency = v["alert_latency_ms"].as_f64().unwrap();
+    assert!((0.0..1000.0).contains(&latency), "{v}");
+    for shot in ["alerts.png", "posture.png", "plan.png"] {
+        assert!(shot_dir().join(shot).is_file(), "{shot} saved");
+    }
+    // The server agrees with what the page showed: one fall, acknowledged by the operator.
+    let (_, falls) = s.get("/api/v1/alerts?kind=fall", &s.admin).await;
+    assert_eq!(falls.as_array().unwrap().len(), 1, "{falls}");
+    assert_eq!(falls[0]["acknowledgement"]["label"], json!("Cmdr Vega"));
     s.stop().await;
 }

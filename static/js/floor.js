@@ -1,7 +1,8 @@
 // The floor plan: a canvas in metres (world x to the right, y up; the service's frame is Z-up with
 // x, y horizontal) with a grid, axis labels and a scale bar, pan by dragging and zoom with the
-// wheel, and the drawing of tracks, fading trails, heading markers and uncertainty halos. The live
-// view and the history replay both draw through it.
+// wheel, and the drawing of tracks, fading trails, heading markers and uncertainty halos. Under the
+// grid, a site's plan image at its scale and origin; over it, the site's zones (and a zone being
+// drawn). The live view and the history replay both draw through it.
 
 const NICE = [1, 2, 5];
 
@@ -94,9 +95,11 @@ export class Trail {
 export class FloorView {
   /**
    * `onChange()` is called after any change of the view (pan, zoom, resize); `onUserPan()` when
-   * the user drags (the live view stops following then).
+   * the user drags (the live view stops following then); `onTap(x, y, event)` (world metres) on a
+   * click that did not drag; `onHover(x, y)` as the pointer moves over the canvas without a
+   * button (null, null when it leaves).
    */
-  constructor(canvas, { onChange = () => {}, onUserPan = () => {}, scale = 40 } = {}) {
+  constructor(canvas, { onChange = () => {}, onUserPan = () => {}, onTap = null, onHover = null, scale = 40 } = {}) {
     this.canvas = canvas;
     this.ctx = canvas.getContext('2d');
     this.scale = scale; // CSS pixels per metre
@@ -108,7 +111,12 @@ export class FloorView {
     this.dirty = true;
     this.onChange = onChange;
     this.onUserPan = onUserPan;
+    this.onTap = onTap;
+    this.onHover = onHover;
     this.drag = null;
+    // The plan layer (setPlan) and whether the last frame drew it.
+    this.plan = null;
+    this.planDrawn = false;
 
     canvas.style.touchAction = 'none';
     canvas.addEventListener('pointerdown', (e) => {
@@ -118,6 +126,10 @@ export class FloorView {
       canvas.classList.add('dragging');
     });
     canvas.addEventListener('pointermove', (e) => {
+      if (!this.drag && this.onHover) {
+        const r = canvas.getBoundingClientRect();
+        this.onHover(...this.toWorld(e.clientX - r.left, e.clientY - r.top));
+      }
       if (!this.drag || this.drag.id !== e.pointerId) return;
       const dx = e.clientX - this.drag.x;
       const dy = e.clientY - this.drag.y;
@@ -132,12 +144,20 @@ export class FloorView {
     });
     const end = (e) => {
       if (this.drag && this.drag.id === e.pointerId) {
+        const tapped = !this.drag.moved && e.type === 'pointerup';
         this.drag = null;
         canvas.classList.remove('dragging');
+        if (tapped && this.onTap) {
+          const r = canvas.getBoundingClientRect();
+          this.onTap(...this.toWorld(e.clientX - r.left, e.clientY - r.top), e);
+        }
       }
     };
     canvas.addEventListener('pointerup', end);
     canvas.addEventListener('pointercancel', end);
+    canvas.addEventListener('pointerleave', () => {
+      if (this.onHover) this.onHover(null, null);
+    });
     canvas.addEventListener(
       'wheel',
       (e) => {
@@ -222,8 +242,51 @@ export class FloorView {
     ctx.setTransform(this.dpr, 0, 0, this.dpr, 0, 0);
     ctx.fillStyle = '#fbfcfd';
     ctx.fillRect(0, 0, this.width, this.height);
-    this.drawGrid();
+    this.planDrawn = this.drawPlan();
+    this.drawGrid(this.planDrawn);
     this.dirty = false;
+    return true;
+  }
+
+  /**
+   * The plan under the grid: `{image, scaleM, originPx: [col, row], widthPx, heightPx}` (an
+   * image element or bitmap, decoded), or null for none. Plan pixel (col, row) is at world
+   * x = (col - originCol) * scaleM, y = (originRow - row) * scaleM: image rows grow down, y up.
+   */
+  setPlan(plan) {
+    if (plan === this.plan) return;
+    this.plan = plan;
+    this.changed();
+  }
+
+  /** The plan's extent in world metres {minX, maxX, minY, maxY}, or null without one. */
+  planBounds() {
+    const p = this.plan;
+    if (!p) return null;
+    const [oc, or] = p.originPx;
+    return {
+      minX: -oc * p.scaleM,
+      maxX: (p.widthPx - oc) * p.scaleM,
+      minY: (or - p.heightPx) * p.scaleM,
+      maxY: or * p.scaleM,
+    };
+  }
+
+  /** Draws the plan image; returns whether any of it was drawn. */
+  drawPlan() {
+    const p = this.plan;
+    const b = this.planBounds();
+    if (!p || !p.image || !b) return false;
+    const [x0, y0] = this.toScreen(b.minX, b.maxY); // the image's top-left corner
+    const w = (b.maxX - b.minX) * this.scale;
+    const h = (b.maxY - b.minY) * this.scale;
+    if (x0 > this.width || y0 > this.height || x0 + w < 0 || y0 + h < 0) return false;
+    const ctx = this.ctx;
+    ctx.save();
+    // Smooth when shrunk, crisp pixels when zoomed far in (a plan's lines stay sharp).
+    ctx.imageSmoothingEnabled = this.scale * p.scaleM < 4;
+    ctx.drawImage(p.image, x0, y0, w, h);
+    ctx.restore();
     return true;
   }
 
@@ -233,7 +296,8 @@ export class FloorView {
     this.drawAxesGlyph();
   }
 
-  drawGrid() {
+  /** The grid; over a plan its lines are translucent so the plan shows through. */
+  drawGrid(overPlan = false) {
     const ctx = this.ctx;
     const { width: w, height: h, scale: s } = this;
     const major = niceAtLeast(90 / s);
@@ -258,8 +322,13 @@ export class FloorView {
       ctx.lineWidth = width;
       ctx.stroke();
     };
-    if (minor * s >= 8) lines(minor, '#eef1f4', 1);
-    lines(major, '#dde2e8', 1);
+    if (overPlan) {
+      if (minor * s >= 8) lines(minor, 'rgba(100, 116, 139, 0.08)', 1);
+      lines(major, 'rgba(100, 116, 139, 0.22)', 1);
+    } else {
+      if (minor * s >= 8) lines(minor, '#eef1f4', 1);
+      lines(major, '#dde2e8', 1);
+    }
 
     // The axes through the origin.
     ctx.beginPath();
@@ -272,7 +341,7 @@ export class FloorView {
       ctx.moveTo(0, Math.round(oy) + 0.5);
       ctx.lineTo(w, Math.round(oy) + 0.5);
     }
-    ctx.strokeStyle = '#b9c2cc';
+    ctx.strokeStyle = overPlan ? 'rgba(100, 116, 139, 0.45)' : '#b9c2cc';
     ctx.lineWidth = 1;
     ctx.stroke();
 
@@ -462,11 +531,19 @@ export class FloorView {
    * A subject: a disc, an arrow along `heading` (radians from +x, counter-clockwise), a label.
    * `novel` outlines the disc in orange (the estimate's posture change is unlike training).
    */
-  marker(x, y, heading, colour, text = '', { highlight = false, radius = 7, alpha = 1, novel = false } = {}) {
+  marker(x, y, heading, colour, text = '', { highlight = false, radius = 7, alpha = 1, novel = false, alarm = 0 } = {}) {
     const ctx = this.ctx;
     const [px, py] = this.toScreen(x, y);
     if (px < -60 || py < -60 || px > this.width + 60 || py > this.height + 60) return;
     ctx.save();
+    if (alarm > 0) {
+      // An unacknowledged alarm: a red ring that pulses (`alarm` is the pulse's phase, 0..1].
+      ctx.beginPath();
+      ctx.arc(px, py, radius + 9 + 8 * alarm, 0, 2 * Math.PI);
+      ctx.lineWidth = 4;
+      ctx.strokeStyle = `rgba(220, 38, 38, ${(0.95 - 0.6 * alarm).toFixed(3)})`;
+      ctx.stroke();
+    }
     ctx.globalAlpha = alpha;
     if (highlight) {
       ctx.beginPath();
@@ -529,6 +606,115 @@ export class FloorView {
       ctx.textAlign = 'left';
       ctx.textBaseline = 'top';
       ctx.fillText(text, px + 6, py + 4);
+    }
+    ctx.restore();
+  }
+
+  /**
+   * Zones: `[{id, name, polygon: [[x, y], ...]}]` filled lightly with their names; those whose id
+   * is in `highlight` (someone is inside) filled strongly, the one whose id is `selected`
+   * outlined in orange. Returns the ids drawn (on screen).
+   */
+  zones(zones, { highlight = new Set(), selected = null } = {}) {
+    const drawn = [];
+    const ctx = this.ctx;
+    for (const z of zones) {
+      const pts = (z.polygon || []).map(([x, y]) => this.toScreen(x, y));
+      if (pts.length < 3) continue;
+      const xs = pts.map((p) => p[0]);
+      const ys = pts.map((p) => p[1]);
+      if (Math.max(...xs) < 0 || Math.min(...xs) > this.width || Math.max(...ys) < 0 || Math.min(...ys) > this.height) continue;
+      const hot = highlight.has(z.id);
+      ctx.save();
+      ctx.beginPath();
+      pts.forEach(([px, py], i) => (i ? ctx.lineTo(px, py) : ctx.moveTo(px, py)));
+      ctx.closePath();
+      ctx.fillStyle = hot ? 'rgba(124, 58, 237, 0.26)' : 'rgba(37, 99, 235, 0.08)';
+      ctx.fill();
+      ctx.lineWidth = hot ? 3 : 1.5;
+      ctx.strokeStyle = hot ? '#7c3aed' : 'rgba(37, 99, 235, 0.7)';
+      if (!hot) ctx.setLineDash([6, 4]);
+      ctx.stroke();
+      ctx.setLineDash([]);
+      if (z.id === selected) {
+        ctx.lineWidth = 3;
+        ctx.strokeStyle = '#ea580c';
+        ctx.stroke();
+      }
+      // The name at the vertices' mean (inside for the convex and most other outlines).
+      const cx = xs.reduce((a, b) => a + b, 0) / xs.length;
+      const cy = ys.reduce((a, b) => a + b, 0) / ys.length;
+      ctx.font = `${hot ? 700 : 600} 12px system-ui, -apple-system, "Segoe UI", Roboto, sans-serif`;
+      ctx.textAlign = 'center';
+      ctx.textBaseline = 'middle';
+      ctx.lineWidth = 3;
+      ctx.strokeStyle = 'rgba(255,255,255,0.9)';
+      ctx.strokeText(z.name, cx, cy);
+      ctx.fillStyle = hot ? '#5b21b6' : '#1e3a8a';
+      ctx.fillText(z.name, cx, cy);
+      ctx.restore();
+      drawn.push(z.id);
+    }
+    return drawn;
+  }
+
+  /** A zone being drawn: its vertices (world [x, y]) and a rubber band to `hover` ([x, y]). */
+  draft(points, hover = null) {
+    if (!points.length && !hover) return;
+    const ctx = this.ctx;
+    const pts = points.map(([x, y]) => this.toScreen(x, y));
+    ctx.save();
+    if (pts.length) {
+      ctx.beginPath();
+      pts.forEach(([px, py], i) => (i ? ctx.lineTo(px, py) : ctx.moveTo(px, py)));
+      if (hover) ctx.lineTo(...this.toScreen(hover[0], hover[1]));
+      if (pts.length >= 2) ctx.closePath();
+      ctx.fillStyle = 'rgba(234, 88, 12, 0.12)';
+      if (pts.length >= 2) ctx.fill();
+      ctx.setLineDash([5, 4]);
+      ctx.lineWidth = 2;
+      ctx.strokeStyle = '#ea580c';
+      ctx.stroke();
+      ctx.setLineDash([]);
+    }
+    for (const [px, py] of pts) {
+      ctx.beginPath();
+      ctx.arc(px, py, 5, 0, 2 * Math.PI);
+      ctx.fillStyle = '#fff';
+      ctx.fill();
+      ctx.lineWidth = 2;
+      ctx.strokeStyle = '#ea580c';
+      ctx.stroke();
+    }
+    ctx.restore();
+  }
+
+  /** An alert's place: a diamond in the kind's colour with a short label. */
+  alertMark(x, y, colour, text = '') {
+    const ctx = this.ctx;
+    const [px, py] = this.toScreen(x, y);
+    if (px < -20 || py < -20 || px > this.width + 20 || py > this.height + 20) return;
+    ctx.save();
+    ctx.beginPath();
+    ctx.moveTo(px, py - 8);
+    ctx.lineTo(px + 8, py);
+    ctx.lineTo(px, py + 8);
+    ctx.lineTo(px - 8, py);
+    ctx.closePath();
+    ctx.fillStyle = colour;
+    ctx.fill();
+    ctx.lineWidth = 2;
+    ctx.strokeStyle = '#fff';
+    ctx.stroke();
+    if (text) {
+      ctx.font = '600 11px system-ui, -apple-system, "Segoe UI", Roboto, sans-serif';
+      ctx.textAlign = 'left';
+      ctx.textBaseline = 'middle';
+      ctx.lineWidth = 3;
+      ctx.strokeStyle = 'rgba(255,255,255,0.9)';
+      ctx.strokeText(text, px + 11, py);
+      ctx.fillStyle = colour;
+      ctx.fillText(text, px + 11, py);
     }
     ctx.restore();
   }

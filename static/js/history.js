@@ -4,12 +4,19 @@
 // tracks panel below it, tracks.js), replayed alike. The replayed marker carries the estimate's
 // uncertainty halo; the runs of novel estimates (posture changes unlike the model's training) are
 // marked in orange on the path and under the time slider.
+//
+// Issue 13: the subject's alerts (GET /alerts?subject_id=) are marked on the timeline at their
+// stream times (started_t to ended_t, coloured by kind; a click replays from there) and on the
+// map at their positions; a site's plan and zones go under the path as on the live view, and
+// with a floor chosen the replayed marker fades while it is on another floor.
 
 import { api } from './api.js';
 import { probe } from './probe.js';
 import { FloorView, NOVEL_COLOUR } from './floor.js';
 import { initTracks, refreshTracks } from './tracks.js';
 import { el, num, duration, subjectColour, say } from './util.js';
+import { SitePicker, loadSites } from './plans.js';
+import { KIND_COLOUR, ALARM_KINDS, kindText } from './alerts.js';
 import {
   loadSubjects,
   fillSubjectSelect,
@@ -24,7 +31,10 @@ const STREAM_GAP_S = 0.5; // replay time between two streams
 let initialised = false;
 let active = false;
 let view;
+let picker = null;
+let fitPlan = false;
 const $ = {};
+const OTHER_FLOOR_ALPHA = 0.3;
 
 // {points, tl, drawIndex, subjectId, total, source: 'history' | 'track', jobId, extent}
 let track = null;
@@ -138,8 +148,33 @@ function stateAt(t) {
   };
 }
 
+function drawSite() {
+  const entry = picker.planEntry();
+  view.setPlan(entry.state === 'ready' ? entry.plan : null);
+  if (fitPlan && entry.state !== 'loading') {
+    fitPlan = false;
+    const b = view.planBounds();
+    if (b && (!track || !track.points.length)) view.fit(b.minX, b.maxX, b.minY, b.maxY, { margin: 0.04, minSpan: 4 });
+  }
+  return entry;
+}
+
+/** The alerts on the timeline, as diamonds at their positions (those on the chosen floor). */
+function drawAlertMarks() {
+  if (!track || !track.alerts) return;
+  for (const a of track.alerts) {
+    if (a.T === null || !picker.onFloor(a.position[2])) continue;
+    // Labelled while the replay is at it (many alerts at one place would hide each other).
+    const now = replayT >= a.T - 1 && replayT <= (a.TEnd === null ? a.T : a.TEnd) + 1;
+    view.alertMark(a.position[0], a.position[1], KIND_COLOUR[a.kind] || '#dc2626', now ? kindText(a) : '');
+  }
+}
+
 function draw() {
+  const entry = drawSite();
   if (!view.begin()) return;
+  $.canvas.dataset.plan = entry.state === 'ready' ? (view.planDrawn ? 'drawn' : 'off-screen') : entry.state;
+  view.zones(picker.zones());
   if (!track || !track.points.length) {
     view.note(track ? 'No estimates in this range.' : 'Choose a subject and load its track.');
     view.end();
@@ -163,12 +198,15 @@ function draw() {
   const n = track.points.length;
   view.spot(track.tl.xs[0], track.tl.ys[0], '#16a34a', 'start');
   view.spot(track.tl.xs[n - 1], track.tl.ys[n - 1], '#dc2626', 'end');
+  drawAlertMarks();
   const subject = subjectById(track.subjectId);
-  view.halo(s.x, s.y, s.sigma, s.point.cov, colour);
+  const onFloor = picker.onFloor(s.point.z);
+  view.halo(s.x, s.y, s.sigma, s.point.cov, colour, { alpha: onFloor ? 0.16 : 0.06 });
   const name = subject ? subject.name : `subject ${track.subjectId}`;
   view.marker(s.x, s.y, s.heading, colour, s.sigma > 0 ? `${name} ±${num(s.sigma, 2)} m` : name, {
     highlight: $.follow.checked,
     novel: !!s.point.novel,
+    alpha: onFloor ? 1 : OTHER_FLOOR_ALPHA,
   });
   view.end();
 }
@@ -233,6 +271,15 @@ function publish() {
     sigmaM: s ? s.sigma : null,
     novel: track.novelCount,
     novelIntervals: track.tl.novel.map(([a, b]) => [track.points[a].t, track.points[b].t]),
+    alerts: (track.alerts || []).map((a) => ({
+      id: a.id,
+      kind: a.kind,
+      started_t: a.started_t,
+      ended_t: a.ended_t,
+      replayT: a.T,
+      replayEnd: a.TEnd,
+    })),
+    onFloor: s ? picker.onFloor(s.point.z) : null,
   };
 }
 
@@ -254,6 +301,97 @@ function markTimeline() {
     }
   }
   $.novel.replaceChildren(...spans);
+}
+
+/**
+ * The replay time of stream time `t` of stream `streamId`, or null when that stream has no
+ * loaded point within a second of it. The points of several streams may interleave (they are
+ * ordered by sample time), so each stream has its own index list.
+ */
+function replayTimeOf(streamId, t) {
+  const idx = track.streams.get(streamId);
+  if (!idx || !Number.isFinite(t)) return null;
+  const { ts, T } = track.tl;
+  if (t < ts[idx[0]] - 1 || t > ts[idx[idx.length - 1]] + 1) return null;
+  let lo = 0;
+  let hi = idx.length - 1;
+  while (hi - lo > 1) {
+    const mid = (lo + hi) >> 1;
+    if (ts[idx[mid]] <= t) lo = mid;
+    else hi = mid;
+  }
+  const k = ts[idx[hi]] <= t ? hi : lo;
+  const i = idx[k];
+  if (t <= ts[i] || k === idx.length - 1) return T[i];
+  // Between this point and the stream's next: proportionally between their replay times.
+  const j = idx[k + 1];
+  const f = ts[j] > ts[i] ? Math.min(1, (t - ts[i]) / (ts[j] - ts[i])) : 0;
+  return T[i] + f * (T[j] - T[i]);
+}
+
+/** The replay time of a stream's last loaded point. */
+function streamEnd(streamId) {
+  const idx = track.streams.get(streamId);
+  return idx ? track.tl.T[idx[idx.length - 1]] : null;
+}
+
+/** Places the subject's alerts on the replay timeline (their replay times on each alert). */
+function placeAlerts(list) {
+  if (!track) return;
+  const range = track.points.length ? track.tl.T[track.tl.T.length - 1] : 0;
+  track.alerts = (list || []).map((a) => {
+    const T = replayTimeOf(a.stream_id, a.started_t);
+    let TEnd = a.ended_t === null ? null : replayTimeOf(a.stream_id, a.ended_t);
+    // Still open, or ended after the loaded range: to the stream's last loaded point.
+    if (T !== null && TEnd === null) TEnd = streamEnd(a.stream_id);
+    return { ...a, T, TEnd: T === null ? null : Math.max(T, TEnd) };
+  });
+  const marks = [];
+  for (const a of track.alerts) {
+    if (a.T === null || !(range > 0)) continue;
+    const left = (100 * a.T) / range;
+    // A fall is a moment: a tick on top; alarms over the other kinds.
+    const width = a.kind === 'fall' ? 0.5 : Math.max(0.4, (100 * (a.TEnd - a.T)) / range);
+    const z = a.kind === 'fall' ? 3 : ALARM_KINDS.has(a.kind) ? 2 : 1;
+    const b = el('button', {
+      type: 'button',
+      class: `alert-mark kind-${a.kind}`,
+      style: `left:${left}%;width:${width}%;z-index:${z};background:${KIND_COLOUR[a.kind] || '#dc2626'}`,
+      title: `${kindText(a)}: t ${num(a.started_t, 1)} to ${a.ended_t === null ? 'now' : `${num(a.ended_t, 1)} s`}`,
+      'aria-label': `${kindText(a)} at t ${num(a.started_t, 1)} s: replay from there`,
+      dataset: { alertId: a.id, kind: a.kind, startedT: a.started_t },
+    });
+    b.addEventListener('click', () => {
+      replayT = a.T;
+      lastTick = performance.now();
+      requestDraw();
+    });
+    marks.push(b);
+  }
+  $.alerts.replaceChildren(...marks);
+  const shown = marks.length;
+  const total = track.alerts.length;
+  const counts = {};
+  for (const a of track.alerts) if (a.T !== null) counts[kindText(a)] = (counts[kindText(a)] || 0) + 1;
+  say(
+    $.alertsInfo,
+    total
+      ? `${shown} of the subject's ${total} alert${total === 1 ? '' : 's'} in this range` +
+          (shown ? `: ${Object.entries(counts).map(([k, n]) => `${n} × ${k}`).join(', ')}` : '') +
+          ' (click a mark on the timeline to replay from it)'
+      : 'No alerts for this subject.',
+  );
+  publish();
+  requestDraw();
+}
+
+async function loadAlerts(id) {
+  try {
+    const list = await api('/alerts', { query: { subject_id: id, limit: 1000 } });
+    if (track && track.subjectId === id && track.source === 'history') placeAlerts(list);
+  } catch (err) {
+    say($.alertsInfo, `The alerts could not be loaded: ${err.message}`);
+  }
 }
 
 function setPlaying(on) {
@@ -288,7 +426,16 @@ function install(points, meta) {
   }
   const extent = points.length ? Math.hypot(maxX - minX, maxY - minY) : 0;
   const novelCount = points.reduce((c, p) => c + (p.novel ? 1 : 0), 0);
-  track = { points, tl, drawIndex, extent, novelCount, ...meta };
+  // Each stream's point indices, in sample time.
+  const streams = new Map();
+  points.forEach((p, i) => {
+    const idx = streams.get(p.stream_id);
+    if (idx) idx.push(i);
+    else streams.set(p.stream_id, [i]);
+  });
+  track = { points, tl, drawIndex, extent, novelCount, streams, alerts: [], ...meta };
+  $.alerts.replaceChildren();
+  say($.alertsInfo, '');
   replayT = 0;
   publish();
   const end = points.length ? tl.T[tl.T.length - 1] : 0;
@@ -316,6 +463,7 @@ async function load() {
     const points = res.points || [];
     install(points, { subjectId: id, total: res.total, source: 'history' });
     fillStreams(points);
+    loadAlerts(id);
     if (points.length) {
       const streams = new Set(points.map((p) => p.stream_id)).size;
       say(
@@ -400,6 +548,8 @@ function init() {
     time: 'replay-time',
     info: 'history-info',
     error: 'history-error',
+    alerts: 'replay-alerts',
+    alertsInfo: 'history-alerts-info',
   })) {
     $[k] = document.getElementById(id);
   }
@@ -435,6 +585,18 @@ function init() {
     if (active) fillSubjectSelect($.subject, $.subject.value || undefined);
   });
   initTracks(showTrackResult);
+  picker = new SitePicker({
+    siteSelect: document.getElementById('history-site'),
+    floorSelect: document.getElementById('history-floor'),
+    legend: document.getElementById('history-floor-legend'),
+    box: document.getElementById('history-site-bar'),
+    onChange: (why) => {
+      if (why === 'site') fitPlan = true;
+      requestDraw();
+      publish();
+    },
+  });
+  picker.fill();
   initialised = true;
 }
 
@@ -443,6 +605,7 @@ export async function enter() {
   const first = !active && !track;
   active = true;
   requestDraw();
+  loadSites(true).then(() => requestDraw(), () => {});
   try {
     await loadSubjects();
   } catch {

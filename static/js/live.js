@@ -4,18 +4,31 @@
 // radial RMS sigma_m; the dot outlined in orange while the estimate is novel); the side list shows
 // state, speed, sigma and model, and follows a subject on click. The socket reconnects with
 // backoff while the view is open.
+//
+// Issue 13: the socket's `snapshot` carries the open alerts and `alert` messages change them
+// (alerts.js keeps them and draws the panel); a subject with an unacknowledged alarm gets a
+// pulsing red ring. Positions carry the posture: a badge in the list, and the detail panel
+// (the followed subject, else the first with a posture) draws its stick figure. A site's plan
+// goes under the grid, its zones over it (highlighted while someone is inside), and with a
+// floor chosen the subjects on other floors are faded; admins and analysts draw zones.
 
-import { api, wsUrl, getToken } from './api.js';
+import { api, wsUrl, getToken, tokenRole, canEditSites } from './api.js';
 import { FloorView, Trail } from './floor.js';
 import { el, num, clock, subjectColour } from './util.js';
 import { loadSubjects, cachedSubjects, subjectById, onSubjects } from './subjects.js';
 import { probe } from './probe.js';
+import * as alerts from './alerts.js';
+import { postureBadge, setPostureBadge, createFigure, updateFigure } from './posture.js';
+import { SitePicker, loadSites, onSites } from './plans.js';
+import { ZoneEditor } from './zones.js';
 
 const IDLE_MS = 2000; // no estimate for longer than this: idle
 const LATENCY_KEEP = 2000; // latencies kept for the percentiles
 const FPS_WINDOW_MS = 2000;
 const SPEED_WINDOW_S = 1.0; // speed over the last second of sample time
 const LIST_EVERY_MS = 250; // the side list's text is refreshed at 4 Hz
+const PULSE_MS = 1200; // the alarm ring's pulse
+const OTHER_FLOOR_ALPHA = 0.22;
 
 const stats = probe.stats;
 const markers = probe.markers;
@@ -29,6 +42,10 @@ let statusNode = null;
 let statsNode = null;
 let countNode = null;
 let followNode = null;
+let picker = null;
+let zones = null;
+let detail = null; // {box, name, badge, figure, where}
+let fitPlan = false; // fit the view to the plan once it has loaded
 
 /** id -> the subject's live state (latest estimate, trail, recent points for the speed). */
 const tracks = new Map();
@@ -74,6 +91,7 @@ function trackFor(id) {
       cov: null,
       novelty: 0,
       novel: false,
+      posture: null,
       lastWall: 0,
       streamed: false,
       trail: new Trail({ maxPoints: 900, minStep: 0.03, minDt: 0.25 }),
@@ -114,6 +132,7 @@ function apply(p, fromSnapshot) {
   tr.cov = Array.isArray(p.cov) ? p.cov : null;
   tr.novelty = Number(p.novelty) || 0;
   tr.novel = !!p.novel;
+  tr.posture = p.posture || null;
   tr.changed = true;
   if (fromSnapshot) {
     tr.lastWall = tr.lastWall || Date.now();
@@ -137,6 +156,7 @@ function apply(p, fromSnapshot) {
   m.cov = tr.cov;
   m.novelty = tr.novelty;
   m.novel = tr.novel;
+  m.posture = tr.posture ? tr.posture.posture : null;
 }
 
 /** The label on the map: the name, and the expected error once there is one. */
@@ -172,6 +192,11 @@ function onMessage(ev) {
       break;
     case 'snapshot':
       for (const p of m.positions || []) apply(p, true);
+      // The open alerts, sent again after a lag: they replace what we had.
+      if (Array.isArray(m.alerts)) alerts.replaceOpen(m.alerts);
+      break;
+    case 'alert':
+      alerts.applyEvent(m.event, m.alert);
       break;
     case 'lagged':
       // The service skipped `missed` estimates; the newest of each subject follows.
@@ -206,6 +231,7 @@ function connect() {
   sock.onopen = () => {
     opened = true;
     attempt = 0;
+    alerts.attachFeed(true);
     for (const tr of tracks.values()) tr.trail.break();
     setStatus('live', 'ok');
   };
@@ -214,6 +240,7 @@ function connect() {
   sock.onclose = (ev) => {
     if (ws !== sock) return;
     ws = null;
+    alerts.attachFeed(false);
     if (!active) return;
     if (!opened) {
       // The upgrade was refused: a 401 or 403 shows the sign-in or the permission message.
@@ -229,6 +256,7 @@ function connect() {
 
 function disconnect() {
   clearTimeout(retryTimer);
+  alerts.attachFeed(false);
   if (ws) {
     const sock = ws;
     ws = null;
@@ -292,6 +320,7 @@ function buildList() {
         { class: 'subject-main' },
         el('div', { class: 'subject-name' }, nameOf(id), el('span', { class: 'muted' }, ` #${id}`)),
         el('div', { class: 'subject-state' }),
+        postureBadge(null, { small: true }),
       ),
       el(
         'div',
@@ -324,6 +353,7 @@ function setText(node, text) {
 
 function updateListText(now) {
   let streaming = 0;
+  const alarmed = alerts.alarmSubjects();
   for (const li of listNode.children) {
     const id = Number(li.dataset.subjectId);
     if (!id) continue;
@@ -355,6 +385,8 @@ function updateListText(now) {
     setText(speed, v === null ? '—' : `${num(v, 2)} m/s`);
     setText(model, tr.model ? `model v${tr.model}` : '');
     setText(sigma, tr.sigma > 0 ? `±${sigmaText(tr.sigma)}` : '');
+    setPostureBadge(li.querySelector('.posture-badge'), tr.posture, { stale: idle });
+    li.classList.toggle('alarm', alarmed.has(id));
     // Novel: the posture change is unlike the model's training (a tooltip says how unlike).
     li.classList.toggle('novel', tr.novel);
     const tip = tr.novel
@@ -376,25 +408,67 @@ function percentiles() {
   stats.latencyP95Ms = at(0.95);
 }
 
+/** The plan of the chosen site under the grid; says on the canvas whether it was drawn. */
+function preparePlan() {
+  const entry = picker.planEntry();
+  view.setPlan(entry.state === 'ready' ? entry.plan : null);
+  if (fitPlan && entry.state !== 'loading') {
+    fitPlan = false;
+    const b = view.planBounds();
+    if (b) {
+      view.fit(b.minX, b.maxX, b.minY, b.maxY, { margin: 0.04, minSpan: 4 });
+      fitted = true;
+    }
+  }
+  return entry;
+}
+
+function drawMarkers(wall) {
+  const alarmed = alerts.alarmSubjects();
+  const phase = ((performance.now() % PULSE_MS) / PULSE_MS) || 0.001;
+  const drawn = [];
+  const one = (tr, highlight) => {
+    const onFloor = picker.onFloor(tr.z);
+    const idle = isIdle(tr, wall);
+    const alpha = onFloor ? (idle ? 0.55 : 1) : OTHER_FLOOR_ALPHA;
+    const alarm = alarmed.has(tr.id);
+    view.marker(tr.x, tr.y, tr.heading, tr.colour, labelOf(tr), {
+      alpha,
+      highlight,
+      novel: tr.novel,
+      alarm: alarm ? phase : 0,
+    });
+    drawn.push({ id: tr.id, x: tr.x, y: tr.y, z: tr.z, floor: picker.floorName(tr.z) || null, onFloor, alpha, alarm });
+  };
+  for (const tr of tracks.values()) if (tr.id !== following) one(tr, false);
+  const f = following !== null ? tracks.get(following) : null;
+  if (f) one(f, true);
+  probe.drawnSubjects = drawn;
+  return alarmed.size > 0;
+}
+
 function draw() {
+  const entry = preparePlan();
   if (!view.begin()) return false;
+  canvas.dataset.plan = entry.state === 'ready' ? (view.planDrawn ? 'drawn' : 'off-screen') : entry.state;
   const wall = Date.now();
+  const shownZones = picker.zones();
+  const drawnZones = view.zones(shownZones, { highlight: alerts.occupiedZones(), selected: zones.selected });
+  canvas.dataset.zones = drawnZones.join(',');
   for (const tr of tracks.values()) {
-    view.trail(tr.trail, tr.colour, { headX: tr.x, headY: tr.y });
+    if (picker.onFloor(tr.z)) view.trail(tr.trail, tr.colour, { headX: tr.x, headY: tr.y });
   }
   // Halos under every marker; what was drawn goes to the probe (for the browser tests).
   for (const tr of tracks.values()) {
-    const h = view.halo(tr.x, tr.y, tr.sigma, tr.cov, tr.colour, { alpha: isIdle(tr, wall) ? 0.08 : 0.16 });
+    const faded = isIdle(tr, wall) || !picker.onFloor(tr.z);
+    const h = view.halo(tr.x, tr.y, tr.sigma, tr.cov, tr.colour, { alpha: faded ? 0.08 : 0.16 });
     const m = markers[tr.id];
     if (m) m.halo = h ? { seq: tr.seq, sigma_m: tr.sigma, scale: view.scale, ...h } : { seq: tr.seq, sigma_m: tr.sigma, scale: view.scale, rPx: 0 };
   }
-  for (const tr of tracks.values()) {
-    if (tr.id === following) continue;
-    view.marker(tr.x, tr.y, tr.heading, tr.colour, labelOf(tr), { alpha: isIdle(tr, wall) ? 0.55 : 1, novel: tr.novel });
-  }
-  const f = following !== null ? tracks.get(following) : null;
-  if (f) view.marker(f.x, f.y, f.heading, f.colour, labelOf(f), { highlight: true, novel: f.novel });
+  const pulsing = drawMarkers(wall);
+  zones.drawDraft();
   if (!tracks.size) view.note('No positions yet: they appear here as soon as a gateway streams.');
+  else if (entry.state === 'error') view.note(`The site plan could not be shown: ${entry.error}`);
   view.end();
   // Full-precision positions on the list items.
   for (const tr of tracks.values()) {
@@ -409,7 +483,33 @@ function draw() {
       tr.changed = true;
     }
   }
+  // The alarm ring pulses: keep drawing while one is shown.
+  if (pulsing) dirty = true;
   return true;
+}
+
+/** The subject the detail panel shows: the followed one, else the first with a posture. */
+function detailSubject() {
+  if (following !== null && tracks.has(following)) return tracks.get(following);
+  let best = null;
+  for (const tr of tracks.values()) {
+    if (tr.posture && (!best || tr.id < best.id)) best = tr;
+  }
+  return best;
+}
+
+function updateDetail(now) {
+  const tr = detailSubject();
+  detail.box.hidden = !tr;
+  if (!tr) return;
+  const stale = isIdle(tr, now);
+  setText(detail.name, nameOf(tr.id));
+  detail.box.dataset.subjectId = String(tr.id);
+  setPostureBadge(detail.badge, tr.posture, { stale });
+  updateFigure(detail.figure, tr.posture, { stale });
+  const floor = picker.floorName(tr.z);
+  const since = tr.posture ? ` · since t ${num(tr.posture.since, 1)} s` : ' · no posture (the model lacks pelvis and leg devices)';
+  setText(detail.where, `x ${num(tr.x, 2)}, y ${num(tr.y, 2)}, z ${num(tr.z, 2)} m${floor ? ` (${floor})` : ''}${since}`);
 }
 
 function frame() {
@@ -432,6 +532,7 @@ function frame() {
   if (start - lastList >= LIST_EVERY_MS) {
     lastList = start;
     updateListText(Date.now());
+    updateDetail(Date.now());
   }
   const end = performance.now();
   if (drew) {
@@ -466,6 +567,53 @@ function frame() {
   }
 }
 
+function initSites() {
+  picker = new SitePicker({
+    siteSelect: document.getElementById('live-site'),
+    floorSelect: document.getElementById('live-floor'),
+    legend: document.getElementById('live-floor-legend'),
+    box: document.getElementById('live-site-bar'),
+    onChange: (why) => {
+      if (why === 'site') fitPlan = true;
+      if (why !== 'plan') zones.refresh();
+      dirty = true;
+    },
+  });
+  zones = new ZoneEditor({
+    picker,
+    view,
+    onChange: () => {
+      dirty = true;
+    },
+  });
+  let first = true;
+  onSites(() => {
+    // The first list: fit the view to the chosen site's plan once it has loaded.
+    if (first) fitPlan = true;
+    first = false;
+    zones.refresh();
+    dirty = true;
+  });
+  document.getElementById('zone-draw').addEventListener('click', () => {
+    // The map must stay put under the clicks.
+    if (following !== null) follow(following);
+  });
+  picker.fill();
+}
+
+function initDetail() {
+  const figure = createFigure();
+  document.getElementById('detail-figure').replaceWith(figure);
+  figure.id = 'detail-figure';
+  detail = {
+    box: document.getElementById('subject-detail'),
+    name: document.getElementById('detail-name'),
+    badge: document.getElementById('detail-posture'),
+    figure,
+    where: document.getElementById('detail-where'),
+  };
+}
+
 function init() {
   canvas = document.getElementById('floor');
   listNode = document.getElementById('subject-list');
@@ -480,6 +628,16 @@ function init() {
     onUserPan: () => {
       if (following !== null) follow(following);
     },
+    onTap: (x, y) => zones.tap(x, y),
+    onHover: (x, y) => zones.move(x, y),
+  });
+  initSites();
+  initDetail();
+  alerts.onAlerts(() => {
+    dirty = true;
+  });
+  alerts.onFollow((id) => {
+    if (following !== id) follow(id);
   });
   document.getElementById('live-fit').addEventListener('click', () => {
     if (following !== null) follow(following);
@@ -503,6 +661,8 @@ export function enter() {
   dirty = true;
   listStale = true;
   loadSubjects().catch(() => {});
+  loadSites(true).catch(() => {});
+  tokenRole().then((role) => zones.setCanWrite(canEditSites(role)), () => zones.setCanWrite(false));
   updateFollowNote();
   connect();
   cancelAnimationFrame(rafId);

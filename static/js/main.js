@@ -1,23 +1,28 @@
 // The dashboard's entry: sign-in with a posetrack token (kept in localStorage), the messages for
 // rejected tokens (401) and missing permissions (403), and hash routing between the views:
-// #/live (default), #/history, #/models, #/evaluations[/ID], #/sessions.
+// #/live (default), #/history, #/models, #/evaluations[/ID], #/sessions, #/sites. The alert
+// badge in the top bar (and the alarm sound) works on every page.
 
-import { getToken, setToken, clearToken, onAuthError, neededRole } from './api.js';
+import { getToken, setToken, clearToken, onAuthError, neededRole, tokenSelf } from './api.js';
 import { loadSubjects, forgetSubjects } from './subjects.js';
+import { forgetSites } from './plans.js';
+import { initAlerts, setSignedIn } from './alerts.js';
 import * as live from './live.js';
 import * as history from './history.js';
 import * as models from './models.js';
 import * as evaluations from './evaluations.js';
 import * as sessions from './sessions.js';
-import './probe.js';
+import * as sites from './sites.js';
+import { probe } from './probe.js';
 
-const VIEWS = { live, history, models, evaluations, sessions };
+const VIEWS = { live, history, models, evaluations, sessions, sites };
 const TITLES = {
   live: 'Live',
   history: 'History',
   models: 'Models',
   evaluations: 'Evaluations',
   sessions: 'Sessions',
+  sites: 'Sites',
 };
 const SIGN_IN = 'Sign in with a posetrack token to see the dashboard.';
 
@@ -49,6 +54,7 @@ function showSignin(text, kind = 'info') {
   byId('app').hidden = true;
   byId('signout-button').hidden = true;
   byId('token-label').textContent = '';
+  setSignedIn(false);
   message(text, kind);
   const input = byId('token-input');
   input.value = '';
@@ -63,7 +69,18 @@ function showApp() {
   byId('signout-button').hidden = false;
   const t = getToken();
   byId('token-label').textContent = t ? `token ${t.slice(0, 7)}…` : '';
+  tokenSelf().then(
+    (me) => {
+      probe.role = me.role;
+      const who = me.label ? `${me.label} · ${me.role}` : `token ${t.slice(0, 7)}… · ${me.role}`;
+      if (getToken() === t) byId('token-label').textContent = who;
+    },
+    () => {
+      probe.role = 'unknown';
+    },
+  );
   message('');
+  setSignedIn(true);
   route();
 }
 
@@ -75,6 +92,7 @@ async function signIn(token) {
   }
   setToken(token);
   forgetSubjects();
+  forgetSites();
   byId('signin-button').disabled = true;
   try {
     await loadSubjects(true);
@@ -98,6 +116,7 @@ async function signIn(token) {
 function signOut() {
   clearToken();
   forgetSubjects();
+  forgetSites();
   showSignin(`Signed out. ${SIGN_IN}`);
 }
 
@@ -106,6 +125,7 @@ onAuthError((err) => {
   if (err.status === 401) {
     clearToken();
     forgetSubjects();
+    forgetSites();
     showSignin(
       `Your token is not valid any more (the server answered: ${err.message}). Sign in with a valid token.`,
       'error',
@@ -149,6 +169,7 @@ function route() {
 }
 
 function start() {
+  initAlerts();
   byId('signin-form').addEventListener('submit', (e) => {
     e.preventDefault();
     signIn(byId('token-input').value);

@@ -13,6 +13,18 @@
 //            marker's halo radius in metres
 //   tracks:  {subjectId, results, shownJob}  the track results listed on the history page
 //   trackDownload: {jobId, format, bytes}  the last track result downloaded
+//   markers[id].posture: the posture class of the latest position (null without one)
+//   drawnSubjects: [{id, x, y, z, floor (name or null), onFloor, alpha, alarm}]  the markers the
+//            last live frame drew (onFloor false: faded, on another floor than the chosen one;
+//            alarm: the pulsing red ring of an unacknowledged alarm)
+//   alerts:  {open: [{id, kind, subject_id, acknowledged}], recent: [ids], unackedAlarms, muted,
+//            sound (the AudioContext's state)}   alertBeeps: the alarm beeps played so far
+//   zones:   {siteId, floor, listed, drafting (corners of the zone being drawn), naming,
+//            selected, canWrite}  the live view's zone panel
+//   role:    the token's role as the dashboard found it
+//   history.alerts: [{id, kind, started_t, ended_t, replayT, replayEnd}]  the subject's alerts on
+//            the replay timeline (replayT null: outside the loaded range)
+// The canvases carry data-plan: none, loading, drawn, off-screen or error.
 
 export const probe = (window.posetrack = window.posetrack || {});
 probe.markers = probe.markers || {};
