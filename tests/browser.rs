@@ -216,7 +216,7 @@ async fn dashboard_frame_rate_with_20_subjects_at_100_hz() {
     s.stop().await;
 }
 
-/// Issue 13 in the browser: a site with a plan (tests/browser/site-plan.svg) and two floors, a
+/// Issue 13 in the browser: a site with a plan (the demo's, src/cli/demo-plan.svg) and two floors, a
 /// gateway walking and, once the page is ready, falling; the alert panel shows the fall within a
 /// second of the server raising it, the stick figure and badge follow the posture, the operator
 /// acknowledges, the floor selector and the plan work, an analyst-level token draws and deletes
@@ -270,7 +270,7 @@ async fn alerts_posture_and_site_plans_in_a_real_browser() {
         .await;
     assert_eq!(st, 201, "{site}");
     let site_id = site["id"].as_i64().unwrap();
-    let svg = std::fs::read(browser_dir().join("site-plan.svg")).unwrap();
+    let svg = include_bytes!("../src/cli/demo-plan.svg").to_vec();
     let (st, v) = s
         .call(
             s.req(

@@ -418,14 +418,45 @@ async fn protocol_a_through_the_service_matches_the_engine() {
         assert_estimate(g, w, i);
     }
 
-    // The operator saw every estimate, in order, as it happened.
+    // The operator saw every estimate, in order, as it happened, and the dropped connection as
+    // a stream-lost alert raised (disconnected) and cleared by the resumed stream.
+    let mut alerts = Vec::new();
     for (i, w) in want.iter().enumerate() {
-        let m = recv(&mut live).await;
+        let mut m = recv(&mut live).await;
+        while m["type"] == json!("alert") {
+            alerts.push(m);
+            m = recv(&mut live).await;
+        }
         assert_eq!(m["type"], json!("estimate"), "{m}");
         assert_eq!(m["subject_id"].as_i64().unwrap(), sid);
         assert_eq!(m["stream_id"].as_str().unwrap(), stream_id);
         assert_estimate(&m, w, i);
     }
+    while alerts.len() < 2 {
+        alerts.push(recv(&mut live).await);
+    }
+    let seen: Vec<_> = alerts
+        .iter()
+        .map(|a| {
+            (
+                a["event"].clone(),
+                a["alert"]["kind"].clone(),
+                a["alert"]["detail"]["reason"].clone(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        seen,
+        [
+            (json!("raised"), json!("stream_lost"), json!("disconnected")),
+            (
+                json!("cleared"),
+                json!("stream_lost"),
+                json!("disconnected")
+            ),
+        ],
+        "{alerts:?}"
+    );
 
     // A new subscription (all subjects) answers with a snapshot holding the latest position.
     send_valid(&mut live, &json!({"type": "subscribe", "subjects": null})).await;

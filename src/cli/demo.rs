@@ -226,6 +226,69 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
         .block_on(demo(cfg, data, a))
 }
 
+/// The demo's plan: an SVG floor plan, 1000 x 700 px.
+const PLAN_SVG: &[u8] = include_bytes!("demo-plan.svg");
+const PLAN_PX: [f64; 2] = [1000.0, 700.0];
+
+/// A site for the dashboard: the demo plan stretched over where the replayed walks go (their
+/// optical paths with 2 m around), two floors, and a 3 m square zone where the first walk that
+/// ends in a fall ends, so the dashboard shows a zone entry and a fall in it.
+async fn demo_site(
+    c: &Client,
+    sessions: &[CaptureSession],
+    fall_every: usize,
+) -> Result<String, String> {
+    let points: Vec<[f64; 3]> = sessions
+        .iter()
+        .flat_map(|s| s.frames.iter().filter_map(|f| f.position))
+        .collect();
+    if points.is_empty() {
+        return Err("the replayed trials have no optical positions".into());
+    }
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in &points {
+        for k in 0..2 {
+            lo[k] = lo[k].min(p[k] - 2.0);
+            hi[k] = hi[k].max(p[k] + 2.0);
+        }
+    }
+    // Metres per pixel so that both extents fit; the plan's top-left corner at (lo.x, hi.y).
+    let scale = ((hi[0] - lo[0]) / PLAN_PX[0]).max((hi[1] - lo[1]) / PLAN_PX[1]);
+    let site = c
+        .post(
+            "/api/v1/sites",
+            json!({"name": "Demo building", "scale_m": scale, "origin_px": [-lo[0] / scale, hi[1] / scale],
+                   "floors": [{"name": "Ground", "base_m": -5.0, "height_m": 8.0},
+                              {"name": "First", "base_m": 3.0, "height_m": 3.0}]}),
+        )
+        .await?;
+    let id = site["id"].as_i64().ok_or("site id")?;
+    c.call(
+        c.http
+            .put(format!("{}/api/v1/sites/{id}/plan", c.base))
+            .header("content-type", "image/svg+xml")
+            .body(PLAN_SVG),
+    )
+    .await?;
+    let falls = &sessions[fall_every.saturating_sub(1) % sessions.len()];
+    let m = falls
+        .frames
+        .iter()
+        .rev()
+        .find_map(|f| f.position)
+        .unwrap_or(points[0]);
+    c.post(
+        &format!("/api/v1/sites/{id}/zones"),
+        json!({"name": "Stairwell B", "floor": 0,
+               "polygon": [[m[0] - 1.5, m[1] - 1.5], [m[0] + 1.5, m[1] - 1.5],
+                           [m[0] + 1.5, m[1] + 1.5], [m[0] - 1.5, m[1] + 1.5]]}),
+    )
+    .await?;
+    Ok(format!(
+        "site {id} \"Demo building\": plan at {scale:.3} m per pixel, floors Ground and First, zone \"Stairwell B\""
+    ))
+}
+
 async fn demo(
     cfg: ServerConfig,
     data: DemoData,
@@ -334,6 +397,10 @@ async fn demo(
         .iter()
         .map(|p| protocols::load_session(p, &opts))
         .collect::<Result<_, _>>()?;
+    match demo_site(&c, &sessions, a.fall_every).await {
+        Ok(line) => println!("{line}"),
+        Err(e) => eprintln!("the demo site was not created: {e}"),
+    }
     let ws_url = format!("ws://{addr}/api/v1/ws/gateway?token={gateway}");
     let replay = async {
         let mut walks = 0usize;

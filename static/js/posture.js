@@ -3,8 +3,8 @@
 // vectors a live position carries (the body's heading frame: x forward, y left, z up; trunk from
 // the hip to the neck, thighs and shins pointing down the legs, index 0 left and 1 right).
 //
-// Front view: the frontal plane, screen x = -y, screen up = z (so as seen from behind the
-// subject: its left leg on the left).
+// Front view: the frontal plane as seen facing the subject, screen x = y, screen up = z (its
+// left leg on the viewer's right, as an operator facing a person sees it).
 // Side view: screen x = x (forward to the right), screen up = z. Both drawn from the hip at the
 // centre. The lines have stable ids (`figure-side-trunk`, ...) and the SVG carries
 // data-posture, for the browser tests.
@@ -117,7 +117,7 @@ function finite3(v) {
 
 /** Screen coordinates (px, y down) of a body-frame vector scaled to `len` metres. */
 function project(name, v, len) {
-  const sx = name === 'front' ? -v[1] : v[0];
+  const sx = name === 'front' ? v[1] : v[0];
   return [sx * len * UNIT, -v[2] * len * UNIT];
 }
 
@@ -140,7 +140,7 @@ function drawView(root, name, f) {
   h.setAttribute('cy', head[1].toFixed(2));
   ['left', 'right'].forEach((side, i) => {
     // The hip joints apart in the front view (at y = +-HIP_HALF_M, projected like the rest).
-    const joint = name === 'front' ? [(i === 0 ? -1 : 1) * HIP_HALF_M * UNIT, 0] : hip;
+    const joint = name === 'front' ? [(i === 0 ? 1 : -1) * HIP_HALF_M * UNIT, 0] : hip;
     const t = project(name, f.thighs[i], THIGH_M);
     const knee = [joint[0] + t[0], joint[1] + t[1]];
     const s = project(name, f.shins[i], SHIN_M);
