@@ -226,6 +226,36 @@ pub fn run(a: DemoArgs) -> Result<(), Box<dyn std::error::Error>> {
         .block_on(demo(cfg, data, a))
 }
 
+/// Replays the walks through the gateway socket, every `fall_every`-th ending in a fall, over
+/// and over (once with `--once`).
+async fn replay_walks(ws_url: &str, sid: i64, sessions: &[CaptureSession], a: &DemoArgs) {
+    let speed = a.speed;
+    let mut walks = 0usize;
+    loop {
+        for s in sessions {
+            walks += 1;
+            let mut frames = s.frames.clone();
+            if a.fall_every > 0 && walks.is_multiple_of(a.fall_every) {
+                frames.extend(crate::client::fall_frames(s, a.lie_s));
+                println!(
+                    "  walking {} ({:.0} s), then falling and lying still for {:.0} s",
+                    s.name,
+                    s.duration() / speed,
+                    a.lie_s / speed
+                );
+            } else {
+                println!("  walking {} ({:.0} s)", s.name, s.duration() / speed);
+            }
+            if let Err(e) = crate::client::replay_frames(ws_url, sid, s, &frames, speed).await {
+                eprintln!("replay of {}: {e}", s.name);
+            }
+        }
+        if a.once {
+            break;
+        }
+    }
+}
+
 /// The demo's plan: an SVG floor plan, 1000 x 700 px.
 const PLAN_SVG: &[u8] = include_bytes!("demo-plan.svg");
 const PLAN_PX: [f64; 2] = [1000.0, 700.0];
@@ -294,7 +324,7 @@ async fn demo(
     data: DemoData,
     a: DemoArgs,
 ) -> Result<(), Box<dyn std::error::Error>> {
-    let (speed, once) = (a.speed, a.once);
+    let speed = a.speed;
     let stop = crate::http::StopSignal::install()?;
     let server = Server::start(cfg.clone()).await?;
     let admin = server
@@ -402,33 +432,7 @@ async fn demo(
         Err(e) => eprintln!("the demo site was not created: {e}"),
     }
     let ws_url = format!("ws://{addr}/api/v1/ws/gateway?token={gateway}");
-    let replay = async {
-        let mut walks = 0usize;
-        loop {
-            for s in &sessions {
-                walks += 1;
-                let mut frames = s.frames.clone();
-                if a.fall_every > 0 && walks.is_multiple_of(a.fall_every) {
-                    frames.extend(crate::client::fall_frames(s, a.lie_s));
-                    println!(
-                        "  walking {} ({:.0} s), then falling and lying still for {:.0} s",
-                        s.name,
-                        s.duration() / speed,
-                        a.lie_s / speed
-                    );
-                } else {
-                    println!("  walking {} ({:.0} s)", s.name, s.duration() / speed);
-                }
-                if let Err(e) = crate::client::replay_frames(&ws_url, sid, s, &frames, speed).await
-                {
-                    eprintln!("replay of {}: {e}", s.name);
-                }
-            }
-            if once {
-                break;
-            }
-        }
-    };
+    let replay = replay_walks(&ws_url, sid, &sessions, &a);
     tokio::select! {
         _ = replay => {},
         _ = stop.wait() => {},

@@ -18,6 +18,7 @@ use std::sync::Arc;
 pub struct AlertsQuery {
     pub subject_id: Option<i64>,
     /// `motionless_pre`, `motionless_alarm`, `fall`, `lying`, `novel`, `stream_lost` or `zone`.
+    #[param(value_type = Option<crate::service::alerts::AlertKindName>)]
     pub kind: Option<String>,
     /// `true`: not cleared yet; `false`: cleared.
     pub active: Option<bool>,
@@ -33,7 +34,8 @@ pub struct AlertsQuery {
 #[utoipa::path(get, path = "/api/v1/alerts", tag = "alerts",
     description = "Alerts, newest first.",
     params(AlertsQuery),
-    responses((status = 200, body = Vec<Alert>), (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
+    responses((status = 200, body = Vec<Alert>), (status = 400, body = ErrorBody, description = "A filter does not parse or is out of range (`details.field` names it)"),
+              (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn list_alerts(
     State(state): State<Arc<AppState>>,

@@ -20,6 +20,7 @@ const WRITE: &[Role] = &[Role::Analyst];
 #[utoipa::path(post, path = "/api/v1/sites", tag = "sites",
     request_body = SiteRequest,
     responses((status = 201, body = Site), (status = 409, body = ErrorBody, description = "A site of that name exists"),
+              (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn create_site(
@@ -61,6 +62,7 @@ pub async fn get_site(
     params(("id" = i64, Path, description = "Site id")),
     request_body = SiteRequest,
     responses((status = 200, body = Site), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody),
+              (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn update_site(
@@ -155,6 +157,7 @@ pub async fn get_plan(
     params(("id" = i64, Path, description = "Site id")),
     request_body = ZoneRequest,
     responses((status = 201, body = ZoneView), (status = 404, body = ErrorBody),
+              (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
               (status = 409, body = ErrorBody, description = "The site has 1000 zones"),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
@@ -175,6 +178,7 @@ pub async fn create_zone(
     params(("id" = i64, Path, description = "Site id"), ("zone_id" = i64, Path, description = "Zone id")),
     request_body = ZoneRequest,
     responses((status = 200, body = ZoneView), (status = 404, body = ErrorBody),
+              (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
               (status = 401, body = ErrorBody), (status = 403, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn update_zone(

@@ -36,6 +36,11 @@ pub const RELOAD_EVERY: Duration = Duration::from_secs(30);
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FloorSpec {
+    #[schema(
+        min_length = 1,
+        max_length = 200,
+        pattern = r"^[^\u0000-\u001F\u007F-\u009F]*[^\s\u0000-\u001F\u007F-\u009F][^\u0000-\u001F\u007F-\u009F]*$"
+    )]
     pub name: String,
     /// Height of the floor's base in the map frame, metres.
     pub base_m: f64,
@@ -48,13 +53,20 @@ pub struct FloorSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SiteRequest {
+    #[schema(
+        min_length = 1,
+        max_length = 200,
+        pattern = r"^[^\u0000-\u001F\u007F-\u009F]*[^\s\u0000-\u001F\u007F-\u009F][^\u0000-\u001F\u007F-\u009F]*$"
+    )]
     pub name: String,
     /// At least one; they must not overlap. Zones name a floor by its index here.
+    #[schema(min_items = 1, max_items = 200)]
     pub floors: Vec<FloorSpec>,
     /// Metres per plan pixel.
     #[schema(exclusive_minimum = 0.0, maximum = 10.0)]
     pub scale_m: f64,
     /// The plan pixel (column, row from the top left) at the map frame's origin.
+    #[schema(min_items = 2, max_items = 2)]
     pub origin_px: [f64; 2],
 }
 
@@ -86,10 +98,16 @@ pub struct ZoneView {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ZoneRequest {
+    #[schema(
+        min_length = 1,
+        max_length = 200,
+        pattern = r"^[^\u0000-\u001F\u007F-\u009F]*[^\s\u0000-\u001F\u007F-\u009F][^\u0000-\u001F\u007F-\u009F]*$"
+    )]
     pub name: String,
     #[schema(minimum = 0)]
     pub floor: i64,
     /// 3 to 256 vertices, map metres; the outline must not cross itself.
+    #[schema(min_items = 3, max_items = 256)]
     pub polygon: Vec<[f64; 2]>,
 }
 
