@@ -9,9 +9,7 @@
 mod common;
 
 use common::data_file;
-use common::server::{
-    METRICS_TOKEN, TestServer, Ws, fresh_db, recv, send_valid, train, upload_bvh,
-};
+use common::server::{METRICS_TOKEN, TestServer, Ws, fresh_db, recv, send_valid};
 use nalgebra::{UnitQuaternion, Vector3};
 use posetrack::core::alerts::AlertConfig;
 use posetrack::core::model::TranslationModel;
@@ -24,7 +22,6 @@ use posetrack::service::safety::SafetyConfig;
 use serde_json::{Value, json};
 use std::time::Duration;
 
-const S16: &str = "cmu/subject16_snu_retargeted_30fps";
 /// The walk through the zone (held out of training).
 const WALK: &str = "cmu/subject16_snu_retargeted_30fps/16_15.bvh";
 /// The walk that freezes, falls and goes silent: long enough for every step (a minute).
@@ -48,21 +45,7 @@ fn short(c: &mut ServerConfig) {
 
 /// A subject with a model trained on two S16 walks, and the walk `walk` to replay.
 async fn subject(s: &TestServer, walk: &str) -> (i64, CaptureSession) {
-    let (_, subj) = s
-        .post(
-            "/api/v1/subjects",
-            &s.admin,
-            &json!({"name": "Firefighter 1"}),
-        )
-        .await;
-    let sid = subj["id"].as_i64().unwrap();
-    let files: Vec<_> = ["16_11", "16_13"]
-        .iter()
-        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
-        .collect();
-    let ids = upload_bvh(s, &s.admin, sid, &files).await;
-    let job = train(s, &s.admin, sid, &json!({"session_ids": ids})).await;
-    assert_eq!(job["status"], json!("done"), "{job}");
+    let (sid, _, _) = common::server::trained_s16(s, "Firefighter 1").await;
     let walk = load_session(
         &data_file(walk),
         &LoadOptions::with_noise(NoisePreset::Mems, 0),

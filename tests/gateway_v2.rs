@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::server::{TestServer, Ws, close_code, recv, send, send_valid, train, upload_bvh};
+use common::server::{TestServer, Ws, close_code, recv, send, send_valid};
 use common::{data_dir, data_file};
 use futures_util::{SinkExt, StreamExt};
 use posetrack::core::model::TranslationModel;
@@ -25,33 +25,9 @@ use tokio_tungstenite::tungstenite::Message;
 const S16: &str = "cmu/subject16_snu_retargeted_30fps";
 const XIO: &str = "imu/xio_imu_mocap_logged_lower_body";
 
-/// A subject with a model trained on two S16 walks (mems, seed 0); the subject id, a gateway
-/// token and the model.
+/// A subject with a model trained on two S16 walks: [`common::server::trained_s16`].
 async fn trained(s: &TestServer) -> (i64, String, TranslationModel) {
-    let (_, subj) = s
-        .post("/api/v1/subjects", &s.admin, &json!({"name": "S"}))
-        .await;
-    let sid = subj["id"].as_i64().unwrap();
-    let files: Vec<_> = ["16_11", "16_13"]
-        .iter()
-        .map(|n| data_file(&format!("{S16}/{n}.bvh")))
-        .collect();
-    let ids = upload_bvh(s, &s.admin, sid, &files).await;
-    let job = train(s, &s.admin, sid, &json!({"session_ids": ids})).await;
-    assert_eq!(job["status"], json!("done"), "{job}");
-    let v = job["model_version"].as_i64().unwrap();
-    let r = s
-        .req(
-            reqwest::Method::GET,
-            &format!("/api/v1/subjects/{sid}/models/{v}/download"),
-            &s.admin,
-        )
-        .send()
-        .await
-        .unwrap();
-    let model = TranslationModel::from_json(&r.text().await.unwrap()).unwrap();
-    let gw = s.token("gateway", &[sid]).await;
-    (sid, gw, model)
+    common::server::trained_s16(s, "S").await
 }
 
 fn s16(name: &str) -> CaptureSession {

@@ -212,17 +212,46 @@ pub fn figure(
     }
 }
 
-/// [`figure`] of one frame's orientations (`legs` as for [`frame_angles`]).
-pub fn frame_figure(
-    orientations: &[Orientation],
-    devices: &[Device],
-    legs: &[usize; 7],
-) -> Option<Figure> {
-    let q = |k: usize| {
-        let d = legs[k];
-        orientations.get(d)?.to_quaternion(&devices.get(d)?.euler)
-    };
-    Some(figure(&q(0)?, [&q(1)?, &q(4)?], [&q(2)?, &q(5)?]))
+/// The pelvis's, thighs' and shins' orientations of one frame (`legs` as for
+/// [`frame_angles`]), for [`angles`] and [`figure`]; `None` when one is missing.
+pub struct Segments {
+    pub pelvis: UnitQuaternion<f64>,
+    pub thighs: [UnitQuaternion<f64>; 2],
+    pub shins: [UnitQuaternion<f64>; 2],
+}
+
+impl Segments {
+    pub fn of_frame(
+        orientations: &[Orientation],
+        devices: &[Device],
+        legs: &[usize; 7],
+    ) -> Option<Segments> {
+        let q = |k: usize| {
+            let d = legs[k];
+            orientations.get(d)?.to_quaternion(&devices.get(d)?.euler)
+        };
+        Some(Segments {
+            pelvis: q(0)?,
+            thighs: [q(1)?, q(4)?],
+            shins: [q(2)?, q(5)?],
+        })
+    }
+
+    pub fn angles(&self) -> Angles {
+        angles(
+            &self.pelvis,
+            [&self.thighs[0], &self.thighs[1]],
+            [&self.shins[0], &self.shins[1]],
+        )
+    }
+
+    pub fn figure(&self) -> Figure {
+        figure(
+            &self.pelvis,
+            [&self.thighs[0], &self.thighs[1]],
+            [&self.shins[0], &self.shins[1]],
+        )
+    }
 }
 
 /// How sure a rule is: 0.5 at its threshold, 1 once `x` is `scale` past it.
@@ -416,11 +445,7 @@ pub fn frame_angles(
     devices: &[Device],
     legs: &[usize; 7],
 ) -> Option<Angles> {
-    let q = |k: usize| {
-        let d = legs[k];
-        orientations.get(d)?.to_quaternion(&devices.get(d)?.euler)
-    };
-    Some(angles(&q(0)?, [&q(1)?, &q(4)?], [&q(2)?, &q(5)?]))
+    Segments::of_frame(orientations, devices, legs).map(|s| s.angles())
 }
 
 /// Labelling by the optical truth: standing where the root's horizontal speed stays under

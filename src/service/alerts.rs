@@ -237,13 +237,7 @@ async fn apply(store: &Store, hub: &LiveHub, metrics: &Metrics, job: AlertJob) {
             }
         },
         AlertJob::Clear { stream_id, key, t } => {
-            match retried("a cleared alert", || store.end_alert(&stream_id, &key, t)).await {
-                Some(Some(row)) => announce(hub, metrics, AlertChange::Cleared, row),
-                Some(None) => {}
-                None => {
-                    metrics.alerts_lost.inc();
-                }
-            }
+            clear(store, hub, metrics, &stream_id, &key, t).await;
         }
         AlertJob::CloseStream { stream_id, t } => {
             let Some(open) =
@@ -253,14 +247,27 @@ async fn apply(store: &Store, hub: &LiveHub, metrics: &Metrics, job: AlertJob) {
                 return;
             };
             for a in open {
-                match retried("a cleared alert", || store.end_alert(&stream_id, &a.key, t)).await {
-                    Some(Some(row)) => announce(hub, metrics, AlertChange::Cleared, row),
-                    Some(None) => {}
-                    None => {
-                        metrics.alerts_lost.inc();
-                    }
-                }
+                clear(store, hub, metrics, &stream_id, &a.key, t).await;
             }
+        }
+    }
+}
+
+/// Ends a stream's open alert of `key` at stream time `t` and announces it (nothing when none
+/// is open).
+async fn clear(
+    store: &Store,
+    hub: &LiveHub,
+    metrics: &Metrics,
+    stream_id: &str,
+    key: &str,
+    t: f64,
+) {
+    match retried("a cleared alert", || store.end_alert(stream_id, key, t)).await {
+        Some(Some(row)) => announce(hub, metrics, AlertChange::Cleared, row),
+        Some(None) => {}
+        None => {
+            metrics.alerts_lost.inc();
         }
     }
 }

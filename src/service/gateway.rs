@@ -789,12 +789,10 @@ impl Attached {
         state.hub.flush().await;
         state.store.close_stream(&id).await.map_err(internal)?;
         state.hub.remove_stream(&id);
-        {
-            let mut core = self.stream.lock().expect("stream lock");
-            core.safety.closed();
-            state.alerts.submit(core.safety.take_jobs(), &state.metrics);
-        }
-        Ok(self.stream.lock().expect("stream lock").next_seq)
+        let mut core = self.stream.lock().expect("stream lock");
+        core.safety.closed();
+        state.alerts.submit(core.safety.take_jobs(), &state.metrics);
+        Ok(core.next_seq)
     }
 }
 

@@ -229,12 +229,10 @@ impl Safety {
         if std::mem::take(&mut self.lost) {
             self.clear(STREAM_LOST.into(), t);
         }
-        let body = self.legs.and_then(|legs| {
-            Some((
-                posture::frame_angles(orientations, devices, &legs)?,
-                posture::frame_figure(orientations, devices, &legs)?,
-            ))
-        });
+        let body = self
+            .legs
+            .and_then(|legs| posture::Segments::of_frame(orientations, devices, &legs))
+            .map(|s| (s.angles(), s.figure()));
         let (angles, view) = match body {
             Some((a, figure)) => {
                 let s = self.posture.push(t, &a);

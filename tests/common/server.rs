@@ -406,3 +406,40 @@ pub async fn train(s: &TestServer, token: &str, subject: i64, body: &Value) -> V
     assert_eq!(st, 202, "{job}");
     wait_for_job(s, token, job["id"].as_i64().unwrap()).await
 }
+
+/// A subject named `name` with a model trained on two S16 walks (16_11 and 16_13, mems, seed
+/// 0): the subject id, a gateway token for it and the model.
+pub async fn trained_s16(
+    s: &TestServer,
+    name: &str,
+) -> (i64, String, posetrack::core::model::TranslationModel) {
+    let (_, subj) = s
+        .post(
+            "/api/v1/subjects",
+            &s.admin,
+            &serde_json::json!({"name": name}),
+        )
+        .await;
+    let sid = subj["id"].as_i64().unwrap();
+    let files: Vec<_> = ["16_11", "16_13"]
+        .iter()
+        .map(|n| super::data_file(&format!("cmu/subject16_snu_retargeted_30fps/{n}.bvh")))
+        .collect();
+    let ids = upload_bvh(s, &s.admin, sid, &files).await;
+    let job = train(s, &s.admin, sid, &serde_json::json!({"session_ids": ids})).await;
+    assert_eq!(job["status"], serde_json::json!("done"), "{job}");
+    let v = job["model_version"].as_i64().unwrap();
+    let r = s
+        .req(
+            reqwest::Method::GET,
+            &format!("/api/v1/subjects/{sid}/models/{v}/download"),
+            &s.admin,
+        )
+        .send()
+        .await
+        .unwrap();
+    let model =
+        posetrack::core::model::TranslationModel::from_json(&r.text().await.unwrap()).unwrap();
+    let gw = s.token("gateway", &[sid]).await;
+    (sid, gw, model)
+}
