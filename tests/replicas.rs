@@ -378,10 +378,13 @@ async fn three_replicas_share_the_work_and_a_killed_one_loses_nothing() {
                 }
                 let back = seqs.windows(2).filter(|w| w[1] <= w[0]).count();
                 assert!(back <= 1, "one handover at most: {back}");
-                let after = seqs.iter().position(|&s| s == next).unwrap();
+                // The handover is the survivor's `next`: the last time it arrives (the dead
+                // replica may have published `next` and a few more before it died, unstored).
+                let after = seqs.iter().rposition(|&s| s == next).unwrap();
                 assert!(
                     seqs[after..].windows(2).all(|w| w[1] == w[0] + 1),
-                    "in order after the handover"
+                    "in order after the handover (at {after}, next {next}): {:?}",
+                    &seqs[after.saturating_sub(20)..(after + 40).min(seqs.len())]
                 );
             } else {
                 assert_eq!(set.len(), n, "subject {i}: every seq reached this operator");
